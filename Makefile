@@ -1,0 +1,54 @@
+# Two commands do all set-up on a fresh machine: `make dataset` and `make test`.
+# Both first run `install`, which is skipped when the stamp for the current
+# pins exists.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+# Debian packages the stack needs beyond a base image: Open3D loads libusb,
+# Mitsuba's LLVM backend needs LLVM 19 (LLVM 15 aborts in the path tracer).
+APT_PACKAGES := libusb-1.0-0 libllvm19
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+SETUP_HASH := $(shell cat requirements.txt requirements-lock.txt pyproject.toml | sha256sum | cut -c1-12)-$(shell echo $(APT_PACKAGES) | sha256sum | cut -c1-6)
+STAMP := $(VENV)/.installed-$(SETUP_HASH)
+
+RECIPE ?= mini
+OUT ?=
+BENCH ?=
+
+.PHONY: help install dataset test bench clean-venv
+
+help:
+	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>]  build a dataset (installs on first use)"
+	@echo "make test                                       run the test suite (installs on first use)"
+	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
+	@echo "make install                                    only the set-up: apt packages, .venv, pins"
+
+install: $(STAMP)
+
+$(STAMP): requirements.txt requirements-lock.txt pyproject.toml
+	@missing=""; for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements.txt -c requirements-lock.txt
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+	@echo "set-up complete ($(STAMP))"
+
+dataset: install
+	$(VENV)/bin/aclkit dataset --recipe $(RECIPE) $(if $(OUT),--out $(OUT))
+
+test: install
+	$(PY) -m pytest -q
+
+bench: install
+	$(VENV)/bin/aclkit bench $(BENCH)
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,1 @@
+"""Core of the toolkit: conventions, dataset format, recipes, command line (no bpy)."""

@@ -1,0 +1,148 @@
+"""Command line: ``aclkit <command> --help``. Each make target calls one of these."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+from aclkit import recipe as recipes
+from aclkit.fileio import FormatError
+
+log = logging.getLogger("aclkit")
+
+
+def cmd_dataset(args: argparse.Namespace) -> int:
+    from aclkit.build import StageMissing, build_dataset, summary_table
+
+    out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
+    try:
+        results = build_dataset(args.recipe, out)
+    except StageMissing as e:
+        log.error("%s", e)
+        return 3
+    print(summary_table(results))
+    return 0 if all(r.status != "failed" for r in results) else 1
+
+
+def cmd_recipes(args: argparse.Namespace) -> int:
+    for name in recipes.available_recipes():
+        r = recipes.load_recipe(name)
+        print(f"{name:<16} {r.splits.train:>3} train {r.splits.test:>3} test  {r.description}")
+    return 0
+
+
+def cmd_scenes(args: argparse.Namespace) -> int:
+    for spec in recipes.scene_specs(recipes.load_recipe(args.recipe)):
+        print(f"{spec.scene_id}\t{spec.split}\t{spec.seed}")
+    return 0
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from aclkit.build import verify_dataset
+    from aclkit.scene_format import verify_manifest
+
+    folder = Path(args.folder)
+    problems = verify_dataset(folder) if (folder / "splits.yaml").is_file() else verify_manifest(folder)
+    for p in problems:
+        print(p)
+    print("complete and intact" if not problems else f"{len(problems)} problem(s)")
+    return 0 if not problems else 1
+
+
+def cmd_import_7scenes(args: argparse.Namespace) -> int:
+    from aclkit.exchange import import_7scenes, list_7scenes_frames
+
+    names = list_7scenes_frames(args.src)
+    if args.first is not None or args.count is not None:
+        start = args.first or 0
+        names = names[start:start + args.count] if args.count is not None else names[start:]
+    done = import_7scenes(args.src, args.out, names, focal=args.focal)
+    print(f"imported {len(done)} frames into {args.out}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from aclkit.exchange import export_7scenes, export_ace
+
+    if args.layout == "7scenes":
+        names = export_7scenes(args.stream, args.out, invalid_depth=args.invalid_depth)
+        print(f"exported {len(names)} frames to {args.out}")
+    else:
+        counts = export_ace(args.out, args.stream, args.test_stream)
+        print(f"exported {counts} frames to {args.out}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from benchmarks.run import run_benchmarks
+
+    return run_benchmarks(args.names)
+
+
+def cmd_test(args: argparse.Namespace) -> int:
+    return subprocess.call([sys.executable, "-m", "pytest", str(recipes.REPO_ROOT / "tests"), *args.pytest_args])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="aclkit", description="Active camera localisation toolkit.")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("dataset", help="build (or resume) a recipe's dataset", description=cmd_dataset.__doc__)
+    s.add_argument("--recipe", default="mini", help="recipe name in datasets/recipes or a YAML path (default: mini)")
+    s.add_argument("--out", default=None, help="dataset folder (default: data/<recipe>)")
+    s.set_defaults(func=cmd_dataset)
+
+    s = sub.add_parser("recipes", help="list the embedded recipes")
+    s.set_defaults(func=cmd_recipes)
+
+    s = sub.add_parser("scenes", help="list a recipe's scenes: id, split, seed")
+    s.add_argument("--recipe", default="mini")
+    s.set_defaults(func=cmd_scenes)
+
+    s = sub.add_parser("verify", help="check a scene or dataset folder against its manifest")
+    s.add_argument("folder")
+    s.set_defaults(func=cmd_verify)
+
+    s = sub.add_parser("import-7scenes", help="import 7-Scenes frames into a stream folder of our format")
+    s.add_argument("src", help="folder of frame-XXXXXX.{color.png|jpg,depth.png,pose.txt}")
+    s.add_argument("out", help="stream folder to write")
+    s.add_argument("--first", type=int, default=None, help="index of the first frame to import")
+    s.add_argument("--count", type=int, default=None, help="number of frames to import")
+    s.add_argument("--focal", type=float, default=None, help="focal length in pixels when there is no camera-intrinsics.txt")
+    s.set_defaults(func=cmd_import_7scenes)
+
+    s = sub.add_parser("export", help="export a stream to the 7-Scenes or ACE/DSAC* layout")
+    s.add_argument("layout", choices=["7scenes", "ace"])
+    s.add_argument("stream", help="stream folder (e.g. <scene>/basis/seq-50cm-60deg)")
+    s.add_argument("out")
+    s.add_argument("--test-stream", default=None, help="ACE only: stream for the test split")
+    s.add_argument("--invalid-depth", type=int, default=65535, choices=[0, 65535],
+                   help="7-Scenes only: code for invalid depth (default 65535, as the original release)")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("bench", help="run benchmarks; each writes benchmarks/results/<name>.json")
+    s.add_argument("names", nargs="*", help="benchmark names (default: all)")
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("test", help="run the test suite (pytest)")
+    s.add_argument("pytest_args", nargs=argparse.REMAINDER, help="passed to pytest")
+    s.set_defaults(func=cmd_test)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except FormatError as e:
+        log.error("%s", e)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,276 @@
+"""Validated, atomic reading and writing of the files a scene folder holds.
+
+Every writer writes to a temporary file in the destination folder and renames
+it into place, so a crash never leaves a half-written file under the final
+name. Every reader checks what it reads and raises ``FormatError`` naming the
+file and the problem.
+
+Array conventions: colour is (H, W, 3) uint8 RGB; depth is (H, W) float32
+planar z in metres with 0 meaning invalid; poses are (4, 4) float64
+``world_from_cam`` (see ``aclkit.conventions``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import IO, Any, Iterator
+
+import numpy as np
+import yaml
+from PIL import Image
+
+from aclkit.conventions import PoseError, check_rigid
+
+DEPTH_PNG_SCALE = 1000.0  # uint16 depth PNGs hold millimetres
+DEPTH_PNG_MAX_M = 65.534  # deeper values are written as 0 (invalid)
+EXR_DEPTH_CHANNEL = "Z"
+
+
+class FormatError(ValueError):
+    """A file is missing, unreadable or does not hold what the format says."""
+
+    def __init__(self, path: Path | str, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+
+# ------------------------------------------------------------------ atomic writes
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    The temporary name keeps the suffix so format-sniffing writers work. On an
+    exception the temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_open(path: Path | str, mode: str = "w") -> Iterator[IO[Any]]:
+    """Open a temporary file for writing that is renamed onto ``path`` when closed cleanly."""
+    with atomic_path(path) as tmp:
+        with open(tmp, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def write_text(path: Path | str, text: str) -> None:
+    with atomic_open(path, "w") as f:
+        f.write(text)
+
+
+def write_yaml(path: Path | str, data: Any) -> None:
+    write_text(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+
+def write_json(path: Path | str, data: Any) -> None:
+    write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+def read_yaml(path: Path | str) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise FormatError(path, f"invalid YAML: {e}") from e
+
+
+def read_json(path: Path | str) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise FormatError(path, f"invalid JSON: {e}") from e
+
+
+def sha256_file(path: Path | str, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------ colour
+
+
+def write_color_png(path: Path | str, color: np.ndarray) -> None:
+    """Write (H, W, 3) uint8 RGB as an 8-bit PNG."""
+    color = np.asarray(color)
+    if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
+        raise FormatError(path, f"colour must be (H, W, 3) uint8, got {color.shape} {color.dtype}")
+    with atomic_path(path) as tmp:
+        Image.fromarray(color, mode="RGB").save(tmp, format="PNG")
+
+
+def read_color(path: Path | str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a colour image (PNG or JPEG) as (H, W, 3) uint8 RGB; ``shape`` = (H, W) to check."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        with Image.open(path) as im:
+            if im.mode not in ("RGB", "RGBA", "L"):
+                raise FormatError(path, f"colour image has unsupported mode {im.mode}")
+            arr = np.asarray(im.convert("RGB"))
+    except (OSError, SyntaxError) as e:
+        raise FormatError(path, f"unreadable image: {e}") from e
+    if shape is not None and arr.shape[:2] != tuple(shape):
+        raise FormatError(path, f"image is {arr.shape[1]}x{arr.shape[0]}, expected {shape[1]}x{shape[0]}")
+    return arr
+
+
+# ------------------------------------------------------------------------- depth
+
+
+def _check_depth(path: Path | str, depth: np.ndarray) -> np.ndarray:
+    depth = np.asarray(depth)
+    if depth.ndim != 2 or depth.dtype != np.float32:
+        raise FormatError(path, f"depth must be (H, W) float32 metres, got {depth.shape} {depth.dtype}")
+    if np.isnan(depth).any():
+        raise FormatError(path, "depth contains NaN (use 0 for invalid pixels)")
+    if (depth < 0).any() or np.isinf(depth).any():
+        raise FormatError(path, "depth contains negative or infinite values (use 0 for invalid pixels)")
+    return depth
+
+
+def depth_to_mm(depth: np.ndarray) -> np.ndarray:
+    """float32 metres (0 = invalid) -> uint16 millimetres (0 = invalid, too deep -> 0)."""
+    mm = np.rint(depth.astype(np.float64) * DEPTH_PNG_SCALE)
+    mm[(depth <= 0) | (depth > DEPTH_PNG_MAX_M)] = 0
+    return mm.astype(np.uint16)
+
+
+def write_depth_exr(path: Path | str, depth: np.ndarray) -> None:
+    """Write (H, W) float32 planar depth in metres as a single-channel ("Z") OpenEXR."""
+    import OpenEXR
+
+    depth = _check_depth(path, depth)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic_path(path) as tmp:
+        OpenEXR.File(header, {EXR_DEPTH_CHANNEL: np.ascontiguousarray(depth)}).write(str(tmp))
+
+
+def read_depth_exr(path: Path | str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read planar depth (H, W) float32 metres from an OpenEXR file's "Z" channel."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        channels = OpenEXR.File(str(path)).channels()
+    except Exception as e:  # the bindings raise a bare RuntimeError
+        raise FormatError(path, f"unreadable OpenEXR: {e}") from e
+    if EXR_DEPTH_CHANNEL not in channels:
+        raise FormatError(path, f"no '{EXR_DEPTH_CHANNEL}' channel (has {sorted(channels)})")
+    depth = np.asarray(channels[EXR_DEPTH_CHANNEL].pixels)
+    if depth.dtype != np.float32:
+        raise FormatError(path, f"depth channel is {depth.dtype}, expected float32")
+    if shape is not None and depth.shape != tuple(shape):
+        raise FormatError(path, f"depth is {depth.shape[1]}x{depth.shape[0]}, expected {shape[1]}x{shape[0]}")
+    return _check_depth(path, depth)
+
+
+def write_depth_png(path: Path | str, depth_mm: np.ndarray) -> None:
+    """Write (H, W) uint16 millimetres (0 = invalid) as a 16-bit PNG."""
+    depth_mm = np.asarray(depth_mm)
+    if depth_mm.ndim != 2 or depth_mm.dtype != np.uint16:
+        raise FormatError(path, f"depth PNG data must be (H, W) uint16 mm, got {depth_mm.shape} {depth_mm.dtype}")
+    with atomic_path(path) as tmp:
+        Image.fromarray(depth_mm).save(tmp, format="PNG")
+
+
+def read_depth_png(path: Path | str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a 16-bit depth PNG as (H, W) uint16 millimetres, unchanged."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        with Image.open(path) as im:
+            arr = np.asarray(im)
+    except (OSError, SyntaxError) as e:
+        raise FormatError(path, f"unreadable image: {e}") from e
+    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8):
+        raise FormatError(path, f"depth PNG must be single-channel 16-bit, got {arr.shape} {arr.dtype}")
+    if arr.dtype != np.uint16:  # PIL gives int32 for mode I;16 on some versions
+        arr = arr.astype(np.uint16)
+    if shape is not None and arr.shape != tuple(shape):
+        raise FormatError(path, f"depth is {arr.shape[1]}x{arr.shape[0]}, expected {shape[1]}x{shape[0]}")
+    return arr
+
+
+def mm_to_depth(depth_mm: np.ndarray, invalid: tuple[int, ...] = (0, 65535)) -> np.ndarray:
+    """uint16 millimetres -> float32 metres; the ``invalid`` codes become 0."""
+    depth = depth_mm.astype(np.float32) / np.float32(DEPTH_PNG_SCALE)
+    depth[np.isin(depth_mm, invalid)] = 0.0
+    return depth
+
+
+# ------------------------------------------------------------------------- poses
+
+
+def format_matrix(matrix: np.ndarray) -> str:
+    """Text for a matrix, one row a line, with every float written exactly (repr)."""
+    return "".join(" ".join(repr(float(v)) for v in row) + "\n" for row in np.asarray(matrix))
+
+
+def write_pose(path: Path | str, pose: np.ndarray, allow_nan: bool = False) -> None:
+    """Write a (4, 4) ``world_from_cam`` pose as text; ``allow_nan`` for "no estimate"."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if allow_nan and np.isnan(pose).all():
+        write_text(path, format_matrix(pose))
+        return
+    try:
+        check_rigid(pose, "pose")
+    except PoseError as e:
+        raise FormatError(path, str(e)) from e
+    write_text(path, format_matrix(pose))
+
+
+def read_matrix(path: Path | str, shape: tuple[int, int]) -> np.ndarray:
+    """Read a whitespace-separated float matrix of the given shape."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as e:
+        raise FormatError(path, f"not a numeric matrix: {e}") from e
+    if m.shape != shape:
+        raise FormatError(path, f"expected a {shape[0]}x{shape[1]} matrix, got {m.shape[0]}x{m.shape[1]}")
+    return m
+
+
+def read_pose(path: Path | str, allow_nan: bool = False) -> np.ndarray:
+    """Read a rigid (4, 4) pose; ``allow_nan`` accepts an all-NaN "no estimate" pose."""
+    m = read_matrix(path, (4, 4))
+    if allow_nan and np.isnan(m).all():
+        return m
+    try:
+        return check_rigid(m, "pose")
+    except PoseError as e:
+        raise FormatError(path, str(e).removeprefix("pose: ")) from e

@@ -1,0 +1,280 @@
+"""Dataset recipes: typed configuration with every default in this one file.
+
+A recipe is a YAML file in ``datasets/recipes/`` (or any path) whose keys
+mirror the dataclasses below. Unknown keys and wrongly typed values are
+errors that name the file and the key. ``scene_specs`` turns a recipe into the
+deterministic list of scenes to build.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+
+from aclkit import fileio
+from aclkit.fileio import FormatError
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+RECIPE_DIR = REPO_ROOT / "datasets" / "recipes"
+
+
+@dataclass
+class SceneParams:
+    """Procedural floor plan and furnishing (``pipeline.scene_plan``). Metres, square metres.
+
+    The total floor area of a split's scenes is drawn from a Beta distribution
+    on [area_min_m2, area_max_m2] with the split's mean, stratified over the
+    split's scenes so that a split's mean area lands close to its target.
+    """
+
+    rooms_min: int = 1
+    rooms_max: int = 3
+    area_min_m2: float = 25.0  # total floor area of a scene
+    area_max_m2: float = 75.0
+    area_mean_train_m2: float = 38.0  # target mean floor area of the train split (paper: 37.89)
+    area_mean_test_m2: float = 43.0  # target mean floor area of the test split (paper: 43.17)
+    area_concentration: float = 4.0  # Beta alpha + beta: larger gives areas closer to the mean
+    min_room_area_m2: float = 6.0  # fewer rooms are made when the area cannot give each this much
+    wall_height_min: float = 2.5
+    wall_height_max: float = 3.0
+    wall_thickness_m: float = 0.12  # interior walls; doorways are cut through them
+    doorway_width_min: float = 0.8
+    doorway_width_max: float = 1.2
+    doorway_height_m: float = 2.1
+    extra_door_probability: float = 0.3  # a door beyond the spanning tree between two adjacent rooms
+    small_exit_probability: float = 0.0  # a room whose only exit is a minimum-width door
+    textureless_wall_fraction: float = 0.7  # fraction of wall area in plain paint
+    repetition: float = 0.5  # 0..1: how often furniture comes in identical rows/grids
+    similar_rooms_probability: float = 0.3  # two rooms share the same furniture set
+    clutter: float = 0.5  # 0..1: density of small objects
+    furniture_clearance_m: float = 0.75  # free gap kept between free-standing pieces
+    doorway_clearance_m: float = 0.9  # depth in front of a doorway (each side) kept free of furniture
+    texture_spacing_m: float = 0.02  # vertex spacing on textured surfaces (colour detail survives)
+    plain_spacing_m: float = 0.5  # vertex spacing on plain-paint surfaces
+    max_attempts: int = 10  # regenerations (next derived seed) before giving up
+
+
+@dataclass
+class MapParams:
+    """Traversable map for a camera on the agent's 1 m plane (``pipeline.traversable``)."""
+
+    resolution_m: float = 0.02  # metres per cell (1-5 cm)
+    agent_radius_m: float = 0.2  # obstacles are dilated by this
+    body_height_m: float = 2.0  # anything from the floor to this height is an obstacle
+    step_height_m: float = 0.05  # geometry lower than this above the floor (rugs) is stepped over
+    floor_tolerance_m: float = 0.05  # a cell has floor if an up-facing surface lies this close to floor level
+    min_traversable_m2: float = 8.0  # scenes with less free area are rejected
+    min_room_free_m2: float = 1.0  # each room needs this much free area in the reachable component
+
+
+@dataclass
+class ScanParams:
+    """SLAM-like basis scan and its keyframes."""
+
+    keyframe_translation_m: float = 0.5
+    keyframe_rotation_deg: float = 60.0
+    camera_height: str = "agent"  # "agent" (1 m plane) or "standing" (~1.5 m)
+    coverage_target: float = 0.8  # fraction of scene surface seen by some keyframe
+    sparse: bool = True  # also write the every-other-keyframe variant
+
+
+@dataclass
+class RenderParams:
+    """Cycles rendering of the basis stream (pinhole, OpenCV intrinsics)."""
+
+    width: int = 640
+    height: int = 480
+    focal_px: float = 480.0
+    samples: int = 4
+    adaptive_threshold: float = 0.05
+    denoise: bool = True
+    max_depth_m: float = 10.0  # farther surfaces are written as invalid (0)
+
+
+@dataclass
+class Splits:
+    train: int = 1
+    test: int = 1
+
+
+@dataclass
+class Recipe:
+    """A named, seeded description of a whole dataset."""
+
+    name: str
+    description: str = ""
+    seed: int = 0
+    splits: Splits = field(default_factory=Splits)
+    scene: SceneParams = field(default_factory=SceneParams)
+    map: MapParams = field(default_factory=MapParams)
+    scan: ScanParams = field(default_factory=ScanParams)
+    render: RenderParams = field(default_factory=RenderParams)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One scene to build: its id, split and seed (derived from the recipe's seed)."""
+
+    scene_id: str
+    split: str
+    index: int
+    seed: int
+
+
+# ------------------------------------------------------------------ loading
+
+
+def _convert(value: Any, tp: Any, where: Path | str, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise FormatError(where, f"key '{key}': expected a mapping, got {type(value).__name__}")
+        return from_dict(tp, value, where, prefix=f"{key}.")
+    if origin in (Union, types.UnionType):
+        errors = []
+        for arg in typing.get_args(tp):
+            if arg is type(None) and value is None:
+                return None
+            try:
+                return _convert(value, arg, where, key)
+            except FormatError as e:
+                errors.append(e.problem)
+        raise FormatError(where, f"key '{key}': {value!r} matches none of {tp}")
+    if origin in (list, tuple):
+        if not isinstance(value, list):
+            raise FormatError(where, f"key '{key}': expected a list, got {type(value).__name__}")
+        (item_tp, *_) = typing.get_args(tp) or (Any,)
+        return [_convert(v, item_tp, where, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise FormatError(where, f"key '{key}': expected a mapping, got {type(value).__name__}")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise FormatError(where, f"key '{key}': expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise FormatError(where, f"key '{key}': expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise FormatError(where, f"key '{key}': expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise FormatError(where, f"key '{key}': expected a string, got {value!r}")
+        return value
+    raise TypeError(f"recipe field type {tp} is not supported")
+
+
+def from_dict(cls: type, data: dict[str, Any], where: Path | str, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise FormatError(where, f"unknown key(s) {[prefix + k for k in unknown]}; known: {sorted(names)}")
+    kwargs = {k: _convert(v, hints[k], where, prefix + k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # a required field is missing
+        raise FormatError(where, f"{prefix or 'recipe'}: {e}") from e
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    return dataclasses.asdict(obj)
+
+
+def validate(recipe: Recipe, where: Path | str) -> Recipe:
+    """Range checks that the types alone cannot express."""
+    s, m, r = recipe.scene, recipe.map, recipe.render
+
+    def need(ok: bool, key: str, msg: str) -> None:
+        if not ok:
+            raise FormatError(where, f"key '{key}': {msg}")
+
+    need(recipe.name.replace("-", "").replace("_", "").isalnum(), "name", f"{recipe.name!r} must be alphanumeric with - or _")
+    need(recipe.splits.train >= 0 and recipe.splits.test >= 0, "splits", "counts must be >= 0")
+    need(recipe.splits.train + recipe.splits.test > 0, "splits", "a recipe needs at least one scene")
+    need(1 <= s.rooms_min <= s.rooms_max <= 4, "scene.rooms_min", "need 1 <= rooms_min <= rooms_max <= 4")
+    need(0 < s.area_min_m2 <= s.area_max_m2, "scene.area_min_m2", "need 0 < area_min_m2 <= area_max_m2")
+    need(0 < s.wall_height_min <= s.wall_height_max, "scene.wall_height_min", "need 0 < min <= max")
+    need(0.8 <= s.doorway_width_min <= s.doorway_width_max, "scene.doorway_width_min", "doorways are at least 0.8 m")
+    for key in ("small_exit_probability", "textureless_wall_fraction", "repetition", "similar_rooms_probability", "clutter"):
+        need(0.0 <= getattr(s, key) <= 1.0, f"scene.{key}", "must lie in [0, 1]")
+    need(s.max_attempts >= 1, "scene.max_attempts", "must be >= 1")
+    for key in ("area_mean_train_m2", "area_mean_test_m2"):
+        need(s.area_min_m2 <= getattr(s, key) <= s.area_max_m2, f"scene.{key}", "must lie in [area_min_m2, area_max_m2]")
+    need(s.area_concentration > 0, "scene.area_concentration", "must be > 0")
+    need(s.min_room_area_m2 > 0, "scene.min_room_area_m2", "must be > 0")
+    need(0.05 <= s.wall_thickness_m <= 0.5, "scene.wall_thickness_m", "must be 5-50 cm")
+    need(1.9 <= s.doorway_height_m < s.wall_height_min, "scene.doorway_height_m", "must be >= 1.9 m and below the walls")
+    need(s.doorway_width_max <= 2.0, "scene.doorway_width_max", "doorways are at most 2 m wide")
+    need(0.0 <= s.extra_door_probability <= 1.0, "scene.extra_door_probability", "must lie in [0, 1]")
+    need(s.furniture_clearance_m >= 0 and s.doorway_clearance_m >= 0, "scene.furniture_clearance_m", "must be >= 0")
+    need(0.005 <= s.texture_spacing_m <= s.plain_spacing_m <= 2.0, "scene.texture_spacing_m",
+         "need 0.005 <= texture_spacing_m <= plain_spacing_m <= 2")
+    need(0.01 <= m.resolution_m <= 0.05, "map.resolution_m", "must be 1-5 cm")
+    need(m.agent_radius_m >= 0 and m.body_height_m > 0, "map.agent_radius_m", "must be non-negative")
+    need(0 <= m.step_height_m < m.body_height_m, "map.step_height_m", "must lie in [0, body_height_m)")
+    need(m.floor_tolerance_m > 0, "map.floor_tolerance_m", "must be > 0")
+    need(m.min_traversable_m2 >= 0 and m.min_room_free_m2 >= 0, "map.min_traversable_m2", "must be >= 0")
+    need(recipe.scan.camera_height in ("agent", "standing"), "scan.camera_height", "must be 'agent' or 'standing'")
+    need(0.0 < recipe.scan.coverage_target <= 1.0, "scan.coverage_target", "must lie in (0, 1]")
+    need(r.width > 0 and r.height > 0 and r.focal_px > 0, "render.width", "image size and focal length must be positive")
+    need(r.samples >= 1, "render.samples", "must be >= 1")
+    return recipe
+
+
+def available_recipes() -> list[str]:
+    return sorted(p.stem for p in RECIPE_DIR.glob("*.yaml"))
+
+
+def recipe_path(name_or_path: str | Path) -> Path:
+    """A recipe name (``mini``) or a path to a YAML file."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml"):
+        if not p.is_file():
+            raise FormatError(p, "recipe file not found")
+        return p
+    p = RECIPE_DIR / f"{name_or_path}.yaml"
+    if not p.is_file():
+        raise FormatError(p, f"no recipe named {str(name_or_path)!r}; available: {available_recipes()}")
+    return p
+
+
+def load_recipe(name_or_path: str | Path) -> Recipe:
+    path = recipe_path(name_or_path)
+    data = fileio.read_yaml(path)
+    if not isinstance(data, dict):
+        raise FormatError(path, "a recipe must be a mapping")
+    return validate(from_dict(Recipe, data, path), path)
+
+
+# ---------------------------------------------------------------- scene list
+
+_SPLIT_STREAMS = {"train": 0, "test": 1}
+
+
+def derive_seed(*parts: int) -> int:
+    """A 31-bit seed determined by the integers ``parts`` (stable across platforms)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint32)[0] >> 1)
+
+
+def scene_specs(recipe: Recipe) -> list[SceneSpec]:
+    """The recipe's scenes in a fixed order: train then test."""
+    specs = []
+    for split, count in (("train", recipe.splits.train), ("test", recipe.splits.test)):
+        for i in range(count):
+            specs.append(SceneSpec(f"{recipe.name}-{split}-{i:02d}", split, i,
+                                   derive_seed(recipe.seed, _SPLIT_STREAMS[split], i)))
+    return specs

@@ -1,0 +1,66 @@
+"""Run benchmarks and write ``benchmarks/results/<name>.json``.
+
+A benchmark is a module ``benchmarks/bench_<name>.py`` with ``run() -> dict``
+returning ``{"name", "metrics": {metric: {"value", "unit"}}, "settings"}``.
+Where a baseline exists it is measured in the same run and reported as a
+ratio, which survives a noisy machine better than absolute times.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from aclkit import fileio
+
+BENCH_DIR = Path(__file__).resolve().parent
+RESULTS_DIR = BENCH_DIR / "results"
+
+
+def available() -> list[str]:
+    return sorted(p.stem.removeprefix("bench_") for p in BENCH_DIR.glob("bench_*.py"))
+
+
+def machine() -> dict:
+    return {"cpu_count": os.cpu_count(), "affinity_cpus": len(os.sched_getaffinity(0)),
+            "processor": platform.processor() or platform.machine(), "python": platform.python_version()}
+
+
+def check_result(result: dict, name: str) -> None:
+    if result.get("name") != name or not isinstance(result.get("metrics"), dict) or not result["metrics"]:
+        raise ValueError(f"benchmark {name}: run() must return name={name!r} and a non-empty 'metrics' dict")
+    for metric, entry in result["metrics"].items():
+        if not (isinstance(entry, dict) and "value" in entry and "unit" in entry):
+            raise ValueError(f"benchmark {name}: metric {metric!r} needs 'value' and 'unit'")
+
+
+def run_benchmarks(names: list[str] | None = None) -> int:
+    """Run the named benchmarks (default: all); returns a process exit code."""
+    names = names or available()
+    unknown = sorted(set(names) - set(available()))
+    if unknown:
+        print(f"unknown benchmark(s) {unknown}; available: {available()}", file=sys.stderr)
+        return 2
+    failed = 0
+    for name in names:
+        print(f"== benchmark {name}", flush=True)
+        start = time.perf_counter()
+        try:
+            result = importlib.import_module(f"benchmarks.bench_{name}").run()
+            check_result(result, name)
+        except Exception:
+            traceback.print_exc()
+            failed += 1
+            continue
+        result["machine"] = machine()
+        result["wall_s"] = round(time.perf_counter() - start, 2)
+        result["date"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        fileio.write_json(RESULTS_DIR / f"{name}.json", result)
+        for metric, entry in result["metrics"].items():
+            print(f"  {metric:<40} {entry['value']!s:>12} {entry['unit']}")
+    return 1 if failed else 0

@@ -1,0 +1,30 @@
+# The paper's ACL-synthetic statistics: 15 train + 20 test indoor scenes,
+# 25-75 m^2 (train mean ~38 m^2, test mean ~43 m^2), textureless walls,
+# repetitive objects and similar rooms.
+name: acl-synthetic
+description: Procedural counterpart of the paper's ACL-synthetic set (15 train / 20 test).
+seed: 5136
+splits: {train: 15, test: 20}
+scene:
+  rooms_min: 1
+  rooms_max: 4
+  area_min_m2: 25.0
+  area_max_m2: 75.0
+  area_mean_train_m2: 37.89  # the paper's table: train mean, test mean
+  area_mean_test_m2: 43.17
+  textureless_wall_fraction: 0.7
+  repetition: 0.6
+  similar_rooms_probability: 0.4
+  small_exit_probability: 0.15
+  clutter: 0.5
+map:
+  resolution_m: 0.02
+scan:
+  keyframe_translation_m: 0.5
+  keyframe_rotation_deg: 60.0
+  coverage_target: 0.8
+render:
+  width: 640
+  height: 480
+  focal_px: 480.0
+  samples: 4

@@ -1,0 +1,1 @@
+"""Baselines, evaluation protocol and reports (no bpy)."""

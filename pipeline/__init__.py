@@ -1,0 +1,1 @@
+"""Blender side: the only package (with blender_addon) that imports bpy."""

@@ -1,0 +1,1 @@
+"""Training side (no bpy): renderer, relocaliser, uncertainty maps, environment, PPO."""

@@ -1,0 +1,128 @@
+"""The dataset driver (resume, failure, missing stages) and the command line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import yaml
+
+from aclkit import build, cli, fileio
+from aclkit.scene_format import is_complete
+
+FAKE_BUILDER = textwrap.dedent('''
+    """A stand-in scene builder for driver tests: writes a scene, optionally dies half-way."""
+    import argparse, os, sys
+    from pathlib import Path
+    from aclkit import fileio
+    from aclkit.scene_format import SceneLayout, SceneMetadata, write_metadata, write_manifest
+    p = argparse.ArgumentParser()
+    for a in ("--recipe", "--scene-id", "--split", "--seed", "--out"):
+        p.add_argument(a)
+    a = p.parse_args()
+    layout = SceneLayout(Path(a.out))
+    write_metadata(layout, SceneMetadata(a.scene_id, int(a.seed), "t", "fake", split=a.split))
+    log = Path(os.environ["FAKE_BUILDER_LOG"])
+    log.write_text(log.read_text() + a.scene_id + "\\n" if log.exists() else a.scene_id + "\\n")
+    if a.scene_id in os.environ.get("FAKE_BUILDER_DIE", ""):
+        sys.exit(9)  # killed before the manifest
+    write_manifest(layout.root)
+''')
+
+
+@pytest.fixture
+def fake_builder(tmp_path, monkeypatch):
+    mod_dir = tmp_path / "mods"
+    mod_dir.mkdir()
+    (mod_dir / "fake_builder.py").write_text(FAKE_BUILDER)
+    monkeypatch.setattr(build, "SCENE_BUILDER", "fake_builder")
+    monkeypatch.setenv("PYTHONPATH", f"{mod_dir}")
+    monkeypatch.setenv("FAKE_BUILDER_LOG", str(tmp_path / "calls.log"))
+    sys.path.insert(0, str(mod_dir))  # for require_stage's find_spec in this process
+    yield tmp_path / "calls.log"
+    sys.path.remove(str(mod_dir))
+
+
+def recipe_file(tmp_path, train=2, test=1):
+    p = tmp_path / "tiny.yaml"
+    p.write_text(yaml.safe_dump({"name": "tiny", "seed": 3, "splits": {"train": train, "test": test}}))
+    return p
+
+
+def test_missing_generator_fails_clearly_after_writing_the_scene_list(tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(build, "SCENE_BUILDER", "pipeline.no_such_stage")
+    out = tmp_path / "data"
+    code = cli.main(["dataset", "--recipe", "mini", "--out", str(out)])
+    assert code == 3
+    assert "not implemented yet" in caplog.text
+    splits = fileio.read_yaml(out / "splits.yaml")
+    assert splits == {"train": ["mini-train-00"], "test": ["mini-test-00"]}
+    assert not (out / "scenes").exists() and not (out / "manifest.json").exists()
+
+
+def test_build_resumes_and_never_marks_a_killed_scene_complete(tmp_path, fake_builder, monkeypatch):
+    out = tmp_path / "data"
+    monkeypatch.setenv("FAKE_BUILDER_DIE", "tiny-train-01")
+    results = build.build_dataset(recipe_file(tmp_path), out)
+    assert [r.status for r in results] == ["complete", "failed", "complete"]
+    assert "exit 9" in results[1].detail
+    assert not (out / "scenes" / "tiny-train-01").exists()  # the partial folder never gets the final name
+    assert not (out / "manifest.json").exists()  # the dataset is not complete
+
+    monkeypatch.delenv("FAKE_BUILDER_DIE")
+    results = build.build_dataset(recipe_file(tmp_path), out)
+    assert [r.status for r in results] == ["skipped", "complete", "skipped"]
+    assert fake_builder.read_text().split() == ["tiny-train-00", "tiny-train-01", "tiny-test-00", "tiny-train-01"]
+    assert build.verify_dataset(out) == []
+
+    # Damage one scene: verification says which file, and the next run rebuilds just that scene.
+    (out / "scenes" / "tiny-test-00" / "scene.yaml").write_text("scene_id: damaged\n")
+    assert any("tiny-test-00" in p and "checksum" in p for p in build.verify_dataset(out))
+    results = build.build_dataset(recipe_file(tmp_path), out)
+    assert [r.status for r in results] == ["skipped", "skipped", "complete"]
+    assert is_complete(out / "scenes" / "tiny-test-00") and build.verify_dataset(out) == []
+
+
+def test_a_folder_of_another_recipe_is_refused(tmp_path, fake_builder):
+    out = tmp_path / "data"
+    build.build_dataset(recipe_file(tmp_path), out)
+    with pytest.raises(fileio.FormatError, match="different recipe"):
+        build.build_dataset(recipe_file(tmp_path, train=3), out)
+
+
+def test_summary_table_counts_failures():
+    table = build.summary_table([build.SceneResult("a", "train", "complete"),
+                                 build.SceneResult("b", "test", "failed", "exit 1")])
+    assert "1/2 scenes complete" in table and "exit 1" in table
+
+
+COMMANDS = ["dataset", "recipes", "scenes", "verify", "import-7scenes", "export", "bench", "test"]
+
+
+def test_every_command_has_help():
+    for command in COMMANDS:
+        proc = subprocess.run([sys.executable, "-m", "aclkit.cli", command, "--help"], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        assert "usage: aclkit " + command in proc.stdout
+    top = subprocess.run([sys.executable, "-m", "aclkit.cli", "--help"], capture_output=True, text=True).stdout
+    assert all(c in top for c in COMMANDS)
+
+
+def test_cli_scenes_and_bad_recipe(capsys, tmp_path):
+    assert cli.main(["scenes", "--recipe", "mini"]) == 0
+    assert "mini-train-00\ttrain\t" in capsys.readouterr().out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nscene: {rooms_max: lots}\n")
+    assert cli.main(["dataset", "--recipe", str(bad), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_cli_import_export_verify(seven_scenes, tmp_path, capsys):
+    stream = tmp_path / "stream"
+    assert cli.main(["import-7scenes", str(seven_scenes), str(stream), "--first", "10", "--count", "2"]) == 0
+    assert sorted(p.name for p in stream.glob("*.pose.txt")) == ["frame-000010.pose.txt", "frame-000011.pose.txt"]
+    assert cli.main(["export", "ace", str(stream), str(tmp_path / "ace")]) == 0
+    assert len(list((tmp_path / "ace" / "train" / "rgb").iterdir())) == 2
+    assert cli.main(["verify", str(stream)]) == 1  # no manifest: incomplete
+    assert "no manifest" in capsys.readouterr().out

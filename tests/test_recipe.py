@@ -1,0 +1,69 @@
+"""Recipes: strict typed loading, every embedded recipe valid, deterministic scene lists."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from aclkit import recipe as recipes
+from aclkit.fileio import FormatError
+
+
+def test_embedded_recipes_load_and_validate():
+    names = recipes.available_recipes()
+    assert {"mini", "acl-synthetic", "stress"} <= set(names)
+    for name in names:
+        r = recipes.load_recipe(name)
+        assert r.name == name
+
+
+def test_acl_synthetic_has_the_papers_split():
+    r = recipes.load_recipe("acl-synthetic")
+    assert (r.splits.train, r.splits.test) == (15, 20)
+    assert (r.scene.area_min_m2, r.scene.area_max_m2) == (25.0, 75.0)
+
+
+def test_scene_list_is_deterministic_and_distinct():
+    r = recipes.load_recipe("acl-synthetic")
+    a, b = recipes.scene_specs(r), recipes.scene_specs(recipes.load_recipe("acl-synthetic"))
+    assert a == b and len(a) == 35
+    assert len({s.seed for s in a}) == 35 and len({s.scene_id for s in a}) == 35
+    assert [s.split for s in a] == ["train"] * 15 + ["test"] * 20
+    r.seed += 1
+    assert {s.seed for s in recipes.scene_specs(r)}.isdisjoint({s.seed for s in a})
+
+
+def write(tmp_path, data) -> str:
+    p = tmp_path / "r.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return str(p)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"name": "x", "sceen": {}}, r"unknown key\(s\) \['sceen'\]"),
+    ({"name": "x", "scene": {"rooms_maxx": 2}}, r"unknown key\(s\) \['scene.rooms_maxx'\]"),
+    ({"name": "x", "scene": {"rooms_max": 2.5}}, "key 'scene.rooms_max': expected an integer"),
+    ({"name": "x", "scene": {"clutter": "lots"}}, "key 'scene.clutter': expected a number"),
+    ({"name": "x", "scan": {"sparse": "yes"}}, "key 'scan.sparse': expected true or false"),
+    ({"name": "x", "scene": {"rooms_max": 7}}, "key 'scene.rooms_min'"),
+    ({"name": "x", "scene": {"doorway_width_min": 0.5}}, "at least 0.8 m"),
+    ({"name": "x", "map": {"resolution_m": 0.1}}, "1-5 cm"),
+    ({"name": "x", "splits": {"train": 0, "test": 0}}, "at least one scene"),
+    ({"description": "no name"}, "name"),
+    ([1, 2], "must be a mapping"),
+])
+def test_bad_recipes_name_the_file_and_key(tmp_path, data, message):
+    path = write(tmp_path, data)
+    with pytest.raises(FormatError, match=message) as err:
+        recipes.load_recipe(path)
+    assert str(err.value).startswith(path)
+
+
+def test_unknown_recipe_name_lists_the_available_ones():
+    with pytest.raises(FormatError, match="available: .*mini"):
+        recipes.load_recipe("nope")
+
+
+def test_defaults_fill_in(tmp_path):
+    r = recipes.load_recipe(write(tmp_path, {"name": "tiny"}))
+    assert r.render.width == 640 and r.map.agent_radius_m == 0.2 and r.scan.keyframe_rotation_deg == 60.0
