@@ -77,7 +77,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from benchmarks.run import run_benchmarks
+    from aclkit.benchrun import run_benchmarks
 
     return run_benchmarks(args.names)
 

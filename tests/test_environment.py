@@ -26,7 +26,7 @@ BLOCK_BPY = (
 
 
 @pytest.mark.parametrize("package", ["aclkit", "aclkit.cli", "aclkit.build", "aclkit.exchange", "policy", "eval",
-                                     "benchmarks.run"])
+                                     "aclkit.benchrun"])
 def test_training_side_imports_without_bpy(package):
     code = BLOCK_BPY + f"import {package}\n"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)

@@ -1,6 +1,6 @@
 """Run benchmarks and write ``benchmarks/results/<name>.json``.
 
-A benchmark is a module ``benchmarks/bench_<name>.py`` with ``run() -> dict``
+A benchmark is a file ``benchmarks/bench_<name>.py`` with ``run() -> dict``
 returning ``{"name", "metrics": {metric: {"value", "unit"}}, "settings"}``.
 Where a baseline exists it is measured in the same run and reported as a
 ratio, which survives a noisy machine better than absolute times.
@@ -8,7 +8,7 @@ ratio, which survives a noisy machine better than absolute times.
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import os
 import platform
 import sys
@@ -17,13 +17,26 @@ import traceback
 from pathlib import Path
 
 from aclkit import fileio
+from aclkit.recipe import REPO_ROOT
 
-BENCH_DIR = Path(__file__).resolve().parent
+# benchmarks/ is loaded by file path, not imported as a package: Dash (an
+# Open3D dependency) installs an unrelated top-level package named
+# `benchmarks` that would shadow ours.
+BENCH_DIR = REPO_ROOT / "benchmarks"
 RESULTS_DIR = BENCH_DIR / "results"
 
 
-def available() -> list[str]:
-    return sorted(p.stem.removeprefix("bench_") for p in BENCH_DIR.glob("bench_*.py"))
+def available(bench_dir: Path = BENCH_DIR) -> list[str]:
+    return sorted(p.stem.removeprefix("bench_") for p in bench_dir.glob("bench_*.py"))
+
+
+def load(name: str, bench_dir: Path = BENCH_DIR):
+    """The module of ``benchmarks/bench_<name>.py``."""
+    path = bench_dir / f"bench_{name}.py"
+    spec = importlib.util.spec_from_file_location(f"aclkit_bench_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def machine() -> dict:
@@ -39,19 +52,20 @@ def check_result(result: dict, name: str) -> None:
             raise ValueError(f"benchmark {name}: metric {metric!r} needs 'value' and 'unit'")
 
 
-def run_benchmarks(names: list[str] | None = None) -> int:
+def run_benchmarks(names: list[str] | None = None, bench_dir: Path = BENCH_DIR,
+                   results_dir: Path = RESULTS_DIR) -> int:
     """Run the named benchmarks (default: all); returns a process exit code."""
-    names = names or available()
-    unknown = sorted(set(names) - set(available()))
+    names = names or available(bench_dir)
+    unknown = sorted(set(names) - set(available(bench_dir)))
     if unknown:
-        print(f"unknown benchmark(s) {unknown}; available: {available()}", file=sys.stderr)
+        print(f"unknown benchmark(s) {unknown}; available: {available(bench_dir)}", file=sys.stderr)
         return 2
     failed = 0
     for name in names:
         print(f"== benchmark {name}", flush=True)
         start = time.perf_counter()
         try:
-            result = importlib.import_module(f"benchmarks.bench_{name}").run()
+            result = load(name, bench_dir).run()
             check_result(result, name)
         except Exception:
             traceback.print_exc()
@@ -60,7 +74,7 @@ def run_benchmarks(names: list[str] | None = None) -> int:
         result["machine"] = machine()
         result["wall_s"] = round(time.perf_counter() - start, 2)
         result["date"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        fileio.write_json(RESULTS_DIR / f"{name}.json", result)
+        fileio.write_json(results_dir / f"{name}.json", result)
         for metric, entry in result["metrics"].items():
             print(f"  {metric:<40} {entry['value']!s:>12} {entry['unit']}")
     return 1 if failed else 0

@@ -1,1 +1,0 @@
-"""Benchmarks: each writes benchmarks/results/<name>.json."""
