@@ -274,3 +274,74 @@ def read_pose(path: Path | str, allow_nan: bool = False) -> np.ndarray:
         return check_rigid(m, "pose")
     except PoseError as e:
         raise FormatError(path, str(e).removeprefix("pose: ")) from e
+
+
+# -------------------------------------------------------------------------- mesh
+
+_PLY_VERTEX = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
+_PLY_FACE = np.dtype([("k", "u1"), ("i", "<i4", 3)])
+
+
+def _ply_header(n_vertices: int, n_faces: int) -> bytes:
+    return (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n_vertices}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode("ascii")
+
+
+def write_mesh_ply(path: Path | str, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> None:
+    """The scene mesh format: binary PLY, float32 xyz + uint8 rgb per vertex, int32 triangles.
+
+    The bytes depend only on the arrays (no timestamps), so the same scene
+    gives the same checksum. Open3D, Mitsuba and Blender read it.
+    """
+    vertices, triangles, colors = np.asarray(vertices), np.asarray(triangles), np.asarray(colors)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
+        raise FormatError(path, f"vertices must be finite (N, 3), got {vertices.shape}")
+    if colors.shape != vertices.shape or colors.dtype != np.uint8:
+        raise FormatError(path, f"colours must be (N, 3) uint8 like the vertices, got {colors.shape} {colors.dtype}")
+    if triangles.ndim != 2 or triangles.shape[1] != 3 or (len(triangles) and (
+            triangles.min() < 0 or triangles.max() >= len(vertices))):
+        raise FormatError(path, "triangles must be (M, 3) indices into the vertices")
+    v = np.empty(len(vertices), _PLY_VERTEX)
+    v["p"] = vertices
+    v["c"] = colors
+    f = np.empty(len(triangles), _PLY_FACE)
+    f["k"] = 3
+    f["i"] = triangles
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(_ply_header(len(v), len(f)))
+            fh.write(v.tobytes())
+            fh.write(f.tobytes())
+
+
+def read_mesh_ply(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read a mesh written by ``write_mesh_ply``: vertices (N, 3) float32, triangles (M, 3) int32, colours (N, 3) uint8."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found")
+    data = path.read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise FormatError(path, "not a PLY file")
+    header = data[: end + len(b"end_header\n")]
+    lines = header.decode("ascii", "replace").splitlines()
+    try:
+        n_v = int(next(l.split()[2] for l in lines if l.startswith("element vertex")))
+        n_f = int(next(l.split()[2] for l in lines if l.startswith("element face")))
+    except (StopIteration, ValueError, IndexError) as e:
+        raise FormatError(path, "PLY header lacks vertex or face counts") from e
+    if header != _ply_header(n_v, n_f):
+        raise FormatError(path, "PLY layout differs from the scene mesh format (xyz float, rgb uchar, int faces)")
+    body = np.frombuffer(data, np.uint8, offset=len(header))
+    need = n_v * _PLY_VERTEX.itemsize + n_f * _PLY_FACE.itemsize
+    if body.size != need:
+        raise FormatError(path, f"PLY body has {body.size} bytes, expected {need}")
+    v = body[: n_v * _PLY_VERTEX.itemsize].view(_PLY_VERTEX)
+    f = body[n_v * _PLY_VERTEX.itemsize:].view(_PLY_FACE)
+    if n_f and (f["k"] != 3).any():
+        raise FormatError(path, "PLY faces must all be triangles")
+    return v["p"].copy(), f["i"].astype(np.int32), v["c"].copy()
