@@ -149,6 +149,17 @@ def world_from_cam_planar(pose: PlanarPose, height: float = AGENT_CAMERA_HEIGHT)
     return out
 
 
+def world_from_cam_look(position: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
+    """OpenCV ``world_from_cam`` (4, 4) of a camera at ``position`` (3,) with heading ``yaw``
+    (the planar convention) tilted up by ``pitch`` radians (negative looks down), no roll."""
+    out = world_from_cam_planar(PlanarPose(0.0, 0.0, yaw))
+    c, s = math.cos(pitch), math.sin(pitch)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about the camera x axis: z towards -y (up)
+    out[:3, :3] = out[:3, :3] @ tilt
+    out[:3, 3] = position
+    return out
+
+
 def planar_from_world_from_cam(world_from_cam: np.ndarray) -> PlanarPose:
     """Project an arbitrary camera pose onto the agent's plane: (x, y, yaw).
 

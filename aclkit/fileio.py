@@ -282,21 +282,27 @@ _PLY_VERTEX = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
 _PLY_FACE = np.dtype([("k", "u1"), ("i", "<i4", 3)])
 
 
-def _ply_header(n_vertices: int, n_faces: int) -> bytes:
+def _ply_header(n_vertices: int, n_faces: int, comment: str = "") -> bytes:
     return (
         "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {n_vertices}\nproperty float x\nproperty float y\nproperty float z\n"
+        + (f"comment {comment}\n" if comment else "")
+        + f"element vertex {n_vertices}\nproperty float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\n"
         f"element face {n_faces}\nproperty list uchar int vertex_indices\nend_header\n"
     ).encode("ascii")
 
 
-def write_mesh_ply(path: Path | str, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray) -> None:
-    """The scene mesh format: binary PLY, float32 xyz + uint8 rgb per vertex, int32 triangles.
+def write_mesh_ply(path: Path | str, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
+                   comment: str = "") -> None:
+    """The scene mesh format: binary PLY, float32 xyz + uint8 rgb (sRGB) per vertex, int32 triangles.
 
-    The bytes depend only on the arrays (no timestamps), so the same scene
-    gives the same checksum. Open3D, Mitsuba and Blender read it.
+    The bytes depend only on the arrays and the optional one-line ``comment``
+    (no timestamps), so the same scene gives the same checksum. Open3D,
+    Mitsuba (colours as the mesh attribute ``vertex_color``, 0-255) and
+    Blender read it.
     """
+    if "\n" in comment:
+        raise FormatError(path, "a PLY comment must be one line")
     vertices, triangles, colors = np.asarray(vertices), np.asarray(triangles), np.asarray(colors)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.isfinite(vertices).all():
         raise FormatError(path, f"vertices must be finite (N, 3), got {vertices.shape}")
@@ -313,7 +319,7 @@ def write_mesh_ply(path: Path | str, vertices: np.ndarray, triangles: np.ndarray
     f["i"] = triangles
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            fh.write(_ply_header(len(v), len(f)))
+            fh.write(_ply_header(len(v), len(f), comment))
             fh.write(v.tobytes())
             fh.write(f.tobytes())
 
@@ -334,7 +340,8 @@ def read_mesh_ply(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         n_f = int(next(l.split()[2] for l in lines if l.startswith("element face")))
     except (StopIteration, ValueError, IndexError) as e:
         raise FormatError(path, "PLY header lacks vertex or face counts") from e
-    if header != _ply_header(n_v, n_f):
+    comment = next((l[len("comment "):] for l in lines if l.startswith("comment ")), "")
+    if header != _ply_header(n_v, n_f, comment):
         raise FormatError(path, "PLY layout differs from the scene mesh format (xyz float, rgb uchar, int faces)")
     body = np.frombuffer(data, np.uint8, offset=len(header))
     need = n_v * _PLY_VERTEX.itemsize + n_f * _PLY_FACE.itemsize

@@ -53,7 +53,7 @@ class SceneParams:
     repetition: float = 0.5  # 0..1: how often furniture comes in identical rows/grids
     similar_rooms_probability: float = 0.3  # two rooms share the same furniture set
     clutter: float = 0.5  # 0..1: density of small objects
-    furniture_clearance_m: float = 0.75  # free gap kept between free-standing pieces
+    furniture_clearance_m: float = 0.6  # free gap kept around free-standing pieces (agent needs 2 x radius)
     doorway_clearance_m: float = 0.9  # depth in front of a doorway (each side) kept free of furniture
     texture_spacing_m: float = 0.02  # vertex spacing on textured surfaces (colour detail survives)
     plain_spacing_m: float = 0.5  # vertex spacing on plain-paint surfaces
@@ -69,6 +69,7 @@ class MapParams:
     body_height_m: float = 2.0  # anything from the floor to this height is an obstacle
     step_height_m: float = 0.05  # geometry lower than this above the floor (rugs) is stepped over
     floor_tolerance_m: float = 0.05  # a cell has floor if an up-facing surface lies this close to floor level
+    floor_fill_radius_m: float = 0.0  # holes in the observed floor up to this radius count as floor (scans)
     min_traversable_m2: float = 8.0  # scenes with less free area are rejected
     min_room_free_m2: float = 1.0  # each room needs this much free area in the reachable component
 
@@ -82,6 +83,21 @@ class ScanParams:
     camera_height: str = "agent"  # "agent" (1 m plane) or "standing" (~1.5 m)
     coverage_target: float = 0.8  # fraction of scene surface seen by some keyframe
     sparse: bool = True  # also write the every-other-keyframe variant
+    # How the operator walks (pipeline.scan_trajectory).
+    viewpoint_spacing_m: float = 1.5  # places the tour visits, spread over the free space
+    clearance_m: float = 0.35  # preferred distance of the path from obstacles
+    planning_resolution_m: float = 0.1  # grid of the shortest-path planner
+    smoothing_m: float = 0.3  # Gaussian smoothing of the walked path (arc length)
+    sweep_amplitude_deg: float = 35.0  # the gaze swings left and right of the walking direction
+    sweep_period_m: float = 3.0  # one left-right swing per this much walking
+    look_around_deg: float = 150.0  # extra turn made at every viewpoint
+    height_jitter_m: float = 0.03  # slow vertical wobble of the camera
+    pitch_jitter_deg: float = 5.0  # slow tilt up and down
+    sample_step_m: float = 0.02  # spacing of the continuous trajectory before keyframing
+    # How coverage is measured (pipeline.coverage).
+    coverage_samples: int = 20000  # surface points sampled by area
+    coverage_range_m: float = 5.0  # a depth sensor's useful range
+    coverage_depth_tolerance_m: float = 0.03  # a point is seen when its depth matches the rendered depth
 
 
 @dataclass
@@ -227,9 +243,18 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(m.agent_radius_m >= 0 and m.body_height_m > 0, "map.agent_radius_m", "must be non-negative")
     need(0 <= m.step_height_m < m.body_height_m, "map.step_height_m", "must lie in [0, body_height_m)")
     need(m.floor_tolerance_m > 0, "map.floor_tolerance_m", "must be > 0")
+    need(0 <= m.floor_fill_radius_m <= 2.0, "map.floor_fill_radius_m", "must lie in [0, 2] m")
     need(m.min_traversable_m2 >= 0 and m.min_room_free_m2 >= 0, "map.min_traversable_m2", "must be >= 0")
     need(recipe.scan.camera_height in ("agent", "standing"), "scan.camera_height", "must be 'agent' or 'standing'")
-    need(0.0 < recipe.scan.coverage_target <= 1.0, "scan.coverage_target", "must lie in (0, 1]")
+    c = recipe.scan
+    need(0.0 < c.coverage_target <= 1.0, "scan.coverage_target", "must lie in (0, 1]")
+    need(c.keyframe_translation_m > 0 and c.keyframe_rotation_deg > 0, "scan.keyframe_translation_m",
+         "keyframe thresholds must be positive")
+    need(c.viewpoint_spacing_m > 0 and c.planning_resolution_m > 0 and c.sample_step_m > 0,
+         "scan.viewpoint_spacing_m", "spacings must be positive")
+    need(c.clearance_m >= 0 and c.smoothing_m >= 0 and c.height_jitter_m >= 0, "scan.clearance_m",
+         "must be non-negative")
+    need(c.coverage_samples >= 100 and c.coverage_range_m > 0, "scan.coverage_samples", "need >= 100 samples")
     need(r.width > 0 and r.height > 0 and r.focal_px > 0, "render.width", "image size and focal length must be positive")
     need(r.samples >= 1, "render.samples", "must be >= 1")
     return recipe

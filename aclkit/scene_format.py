@@ -75,6 +75,11 @@ class SceneLayout:
         return self.root / "basis" / name
 
     @property
+    def scan_plan(self) -> Path:
+        """The planned basis scan: keyframe poses, sparse subset, coverage (JSON)."""
+        return self.root / "basis" / "scan.json"
+
+    @property
     def scene_model(self) -> Path:
         """Slot: TSDF-fused scene model (mesh + point cloud) from the basis stream."""
         return self.root / "model"
@@ -97,6 +102,11 @@ class SceneLayout:
     @property
     def manifest(self) -> Path:
         return self.root / MANIFEST
+
+
+def stream_name(translation_m: float, rotation_deg: float, sparse: bool = False) -> str:
+    """Name of a keyframe stream by its thresholds, e.g. ``seq-50cm-60deg`` (``-sparse``: every other)."""
+    return f"seq-{round(translation_m * 100)}cm-{round(rotation_deg)}deg" + ("-sparse" if sparse else "")
 
 
 # ---------------------------------------------------------------------- metadata

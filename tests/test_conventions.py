@@ -167,3 +167,16 @@ def test_planar_pose_rejects_nan_and_vertical_cameras():
     down = np.eye(4)  # OpenCV camera with z forward = world +z: looks straight up
     with pytest.raises(ValueError, match="yaw is undefined"):
         cv.planar_from_world_from_cam(down)
+
+
+@given(coords, coords, angles, st.floats(-1.2, 1.2))
+def test_look_pose_tilts_the_optical_axis_up_and_keeps_yaw(x, y, yaw, pitch):
+    pose = cv.world_from_cam_look(np.array([x, y, 1.4]), yaw, pitch)
+    cv.check_rigid(pose)
+    forward = pose[:3, 2]
+    assert forward[2] == pytest.approx(math.sin(pitch), abs=1e-9)  # positive pitch looks up
+    assert pose[:3, 0][2] == pytest.approx(0.0, abs=1e-9)  # no roll: the x axis stays level
+    q = cv.planar_from_world_from_cam(pose)
+    assert math.cos(q.yaw - yaw) == pytest.approx(1.0) and q.x == x and q.y == y
+    level = cv.world_from_cam_look(np.array([x, y, cv.AGENT_CAMERA_HEIGHT]), yaw)
+    np.testing.assert_allclose(level, cv.world_from_cam_planar(cv.PlanarPose(x, y, yaw)), atol=1e-12)

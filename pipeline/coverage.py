@@ -1,0 +1,61 @@
+"""How much of a scene's surface a set of camera poses sees (no bpy).
+
+Surface points are sampled uniformly by area from the scene mesh; a point is
+seen by a pose when it lies in the image, in front of the camera within the
+sensor's range, and the depth rendered at its pixel agrees with its own depth
+(so occluded points do not count). Coverage is the fraction of points seen
+by at least one pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from aclkit.conventions import Intrinsics, invert_pose, transform_points
+
+
+def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) points uniformly distributed over the mesh surface (area-weighted)."""
+    tri = vertices[triangles].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if area.sum() <= 0:
+        raise ValueError("the mesh has no surface area")
+    pick = rng.choice(len(tri), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1.0
+    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+    t = tri[pick]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
+def seen_by(points: np.ndarray, world_from_cam: np.ndarray, depth: np.ndarray, intr: Intrinsics,
+            max_range: float, tolerance: float) -> np.ndarray:
+    """(N,) bool: which world points (N, 3) are visible in a frame with rendered planar ``depth``."""
+    cam = transform_points(invert_pose(world_from_cam), points)
+    z = cam[:, 2]
+    ok = (z > 0.05) & (z < max_range)
+    uv = np.full((len(points), 2), -1.0)
+    uv[ok] = intr.project(cam[ok])
+    u = np.floor(uv[:, 0]).astype(np.int64)
+    v = np.floor(uv[:, 1]).astype(np.int64)
+    ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    d = np.zeros(len(points))
+    d[ok] = depth[v[ok], u[ok]]
+    return ok & (d > 0) & (np.abs(d - z) < tolerance)
+
+
+def cumulative_coverage(points: np.ndarray, poses: list[np.ndarray], render_depth, intr: Intrinsics,
+                        max_range: float, tolerance: float) -> np.ndarray:
+    """(len(poses),) coverage after each pose in order; ``render_depth(pose) -> (H, W)`` depth."""
+    seen = np.zeros(len(points), dtype=bool)
+    out = np.empty(len(poses))
+    for i, pose in enumerate(poses):
+        seen |= seen_by(points, pose, render_depth(pose), intr, max_range, tolerance)
+        out[i] = seen.mean()
+    return out
+
+
+def truncate_to_target(cumulative: np.ndarray, target: float) -> int:
+    """Number of leading poses needed to reach ``target`` coverage (all of them if never reached)."""
+    reached = np.nonzero(cumulative >= target)[0]
+    return int(reached[0]) + 1 if len(reached) else len(cumulative)
