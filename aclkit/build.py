@@ -7,10 +7,14 @@ Dataset folder::
     <out>/scenes/<id>/    one scene folder each (see datasets/FORMAT.md)
     <out>/manifest.json   written when every scene is complete
 
-Each scene is built by ``pipeline.build_scene`` in its own subprocess (bpy
-leaks memory across scenes and may crash at exit); success is judged by the
-scene's manifest, never by the exit code alone. A complete scene is skipped
-on a rerun; an incomplete one is rebuilt from scratch.
+Each scene goes through stages (``SCENE_STAGES``): the procedural scene
+(``pipeline.build_scene``), the scan plan and the Cycles basis stream. Blender
+stages run in their own subprocess (bpy leaks memory across scenes and may
+crash at exit); success is judged by the files written, never by the exit
+code alone. The work happens in a hidden ``.<id>.partial`` folder; a scene
+gets its final name only once every stage has finished and its manifest is
+written. A complete scene is skipped on a rerun, a damaged one is rebuilt,
+an interrupted one resumes at its first unfinished stage.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Sequence
 
 from tqdm import tqdm
 
@@ -68,28 +73,89 @@ def require_stage(module: str, what: str, issue: str) -> None:
                            "nothing was generated beyond recipe.yaml and splits.yaml")
 
 
-def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path) -> SceneResult:
-    """Run the scene builder in a subprocess; the manifest decides success."""
-    if scene_dir.exists():
-        shutil.rmtree(scene_dir)  # incomplete leftovers: rebuild from scratch
-    tmp_dir = scene_dir.with_name(f".{scene_dir.name}.partial")
-    if tmp_dir.exists():
-        shutil.rmtree(tmp_dir)
+# ------------------------------------------------------------------ scene stages
+# Each stage works in the scene's hidden ``.<id>.partial`` folder and returns
+# None on success or the reason it failed. A finished stage leaves a hidden
+# marker, so a rerun resumes at the first unfinished stage.
+
+
+def _tail(proc: subprocess.CompletedProcess) -> str:
+    return " | ".join((proc.stderr or proc.stdout).strip().splitlines()[-5:])
+
+
+def stage_scene(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
+    """The procedural scene (bpy, own process): its own manifest decides success."""
     cmd = [sys.executable, "-m", SCENE_BUILDER, "--recipe", str(recipe_file), "--scene-id", spec.scene_id,
-           "--split", spec.split, "--seed", str(spec.seed), "--out", str(tmp_dir)]
+           "--split", spec.split, "--seed", str(spec.seed), "--out", str(work)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
-    problems = verify_manifest(tmp_dir) if tmp_dir.is_dir() else [f"{tmp_dir}: not written"]
-    if problems:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
-        return SceneResult(spec.scene_id, spec.split, "failed",
-                           f"exit {proc.returncode}; {problems[0]}; " + " | ".join(tail))
-    os.replace(tmp_dir, scene_dir)
+    problems = verify_manifest(work) if work.is_dir() else [f"{work}: not written"]
+    return f"exit {proc.returncode}; {problems[0]}; {_tail(proc)}" if problems else None
+
+
+def stage_scan(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
+    """Plan the basis scan (no bpy): trajectory, keyframes, coverage."""
+    from pipeline.basis_scan import plan_basis_scan
+
+    plan = plan_basis_scan(work, recipes.load_recipe(recipe_file), spec.seed)
+    return None if plan["keyframes"] else "the scan plan has no keyframes"
+
+
+def stage_render(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
+    """Render the basis stream with Cycles (bpy, own process); resumes frame by frame."""
+    from aclkit.scene_format import list_frames
+
+    cmd = [sys.executable, "-m", "pipeline.render_basis", "--scene", str(work), "--recipe", str(recipe_file)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    plan = fileio.read_json(SceneLayout(work).scan_plan)
+    wanted = [k["name"] for k in plan["keyframes"]]
+    have = list_frames(SceneLayout(work).stream(plan["stream"]))
+    if have != wanted:
+        return f"exit {proc.returncode}; {len(have)}/{len(wanted)} frames rendered; {_tail(proc)}"
+    return None
+
+
+SCENE_STAGES: dict[str, Callable[[SceneSpec, Path, Path], str | None]] = {
+    "scene": stage_scene,
+    "scan": stage_scan,
+    "render": stage_render,
+}
+
+
+def _marker(work: Path, stage: str) -> Path:
+    return work / f".stage-{stage}.done"
+
+
+def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Sequence[str]) -> SceneResult:
+    """Run the stages in the scene's partial folder; write the manifest and move it into place."""
+    if scene_dir.exists():
+        shutil.rmtree(scene_dir)  # a damaged or incomplete scene: rebuild
+    work = scene_dir.with_name(f".{scene_dir.name}.partial")
+    if work.exists() and not _marker(work, stages[0]).exists():
+        shutil.rmtree(work)  # the first stage never finished: start clean
+    for stage in stages:
+        if _marker(work, stage).exists():
+            continue
+        log.info("%s: stage %s", spec.scene_id, stage)
+        problem = SCENE_STAGES[stage](spec, recipe_file, work)
+        if problem:
+            if stage == stages[0] and work.exists():
+                shutil.rmtree(work)
+            return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
+        _marker(work, stage).touch()
+    for stage in stages:
+        _marker(work, stage).unlink()
+    write_manifest(work)
+    os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "complete")
 
 
-def build_dataset(recipe_name: str | Path, out: Path | str) -> list[SceneResult]:
-    """Build (or resume) the dataset of ``recipe_name`` in ``out``."""
+def build_dataset(recipe_name: str | Path, out: Path | str,
+                  stages: Sequence[str] = tuple(SCENE_STAGES)) -> list[SceneResult]:
+    """Build (or resume) the dataset of ``recipe_name`` in ``out`` through ``stages``."""
     out = Path(out)
+    unknown = sorted(set(stages) - set(SCENE_STAGES))
+    if unknown or not stages or stages[0] != "scene":
+        raise ValueError(f"stages must start with 'scene' and be among {list(SCENE_STAGES)}, got {list(stages)}")
     recipe = recipes.load_recipe(recipe_name)
     specs = write_dataset_skeleton(recipe, out)
     log.info("recipe %s: %d scenes (%d train, %d test) -> %s", recipe.name, len(specs),
@@ -101,11 +167,12 @@ def build_dataset(recipe_name: str | Path, out: Path | str) -> list[SceneResult]
         if layout.root.is_dir() and not verify_manifest(layout.root):
             results.append(SceneResult(spec.scene_id, spec.split, "skipped"))
             continue
-        results.append(build_scene(spec, out / "recipe.yaml", layout.root))
+        results.append(build_scene(spec, out / "recipe.yaml", layout.root, stages))
     if all(r.status != "failed" for r in results):
         listed = [out / "recipe.yaml", out / "splits.yaml"]
         listed += [SceneLayout(out / "scenes" / s.scene_id).manifest for s in specs]
-        write_manifest(out, {"recipe": recipe.name, "scenes": [s.scene_id for s in specs]}, files=listed)
+        write_manifest(out, {"recipe": recipe.name, "scenes": [s.scene_id for s in specs],
+                             "stages": list(stages)}, files=listed)
     return results
 
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from aclkit import recipe as recipes
+from aclkit.build import SCENE_STAGES
 from aclkit.fileio import FormatError
 
 log = logging.getLogger("aclkit")
@@ -19,7 +20,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
     try:
-        results = build_dataset(args.recipe, out)
+        results = build_dataset(args.recipe, out, stages=tuple(args.stages.split(",")))
     except StageMissing as e:
         log.error("%s", e)
         return 3
@@ -94,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("dataset", help="build (or resume) a recipe's dataset", description=cmd_dataset.__doc__)
     s.add_argument("--recipe", default="mini", help="recipe name in datasets/recipes or a YAML path (default: mini)")
     s.add_argument("--out", default=None, help="dataset folder (default: data/<recipe>)")
+    s.add_argument("--stages", default=",".join(SCENE_STAGES),
+                   help=f"comma-separated scene stages to run, in order (default: {','.join(SCENE_STAGES)})")
     s.set_defaults(func=cmd_dataset)
 
     s = sub.add_parser("recipes", help="list the embedded recipes")

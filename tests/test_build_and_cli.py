@@ -65,14 +65,14 @@ def test_missing_generator_fails_clearly_after_writing_the_scene_list(tmp_path, 
 def test_build_resumes_and_never_marks_a_killed_scene_complete(tmp_path, fake_builder, monkeypatch):
     out = tmp_path / "data"
     monkeypatch.setenv("FAKE_BUILDER_DIE", "tiny-train-01")
-    results = build.build_dataset(recipe_file(tmp_path), out)
+    results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",))
     assert [r.status for r in results] == ["complete", "failed", "complete"]
     assert "exit 9" in results[1].detail
     assert not (out / "scenes" / "tiny-train-01").exists()  # the partial folder never gets the final name
     assert not (out / "manifest.json").exists()  # the dataset is not complete
 
     monkeypatch.delenv("FAKE_BUILDER_DIE")
-    results = build.build_dataset(recipe_file(tmp_path), out)
+    results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",))
     assert [r.status for r in results] == ["skipped", "complete", "skipped"]
     assert fake_builder.read_text().split() == ["tiny-train-00", "tiny-train-01", "tiny-test-00", "tiny-train-01"]
     assert build.verify_dataset(out) == []
@@ -80,16 +80,43 @@ def test_build_resumes_and_never_marks_a_killed_scene_complete(tmp_path, fake_bu
     # Damage one scene: verification says which file, and the next run rebuilds just that scene.
     (out / "scenes" / "tiny-test-00" / "scene.yaml").write_text("scene_id: damaged\n")
     assert any("tiny-test-00" in p and "checksum" in p for p in build.verify_dataset(out))
-    results = build.build_dataset(recipe_file(tmp_path), out)
+    results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",))
     assert [r.status for r in results] == ["skipped", "skipped", "complete"]
     assert is_complete(out / "scenes" / "tiny-test-00") and build.verify_dataset(out) == []
 
 
 def test_a_folder_of_another_recipe_is_refused(tmp_path, fake_builder):
     out = tmp_path / "data"
-    build.build_dataset(recipe_file(tmp_path), out)
+    build.build_dataset(recipe_file(tmp_path), out, stages=("scene",))
     with pytest.raises(fileio.FormatError, match="different recipe"):
-        build.build_dataset(recipe_file(tmp_path, train=3), out)
+        build.build_dataset(recipe_file(tmp_path, train=3), out, stages=("scene",))
+
+
+def test_a_failed_later_stage_resumes_without_redoing_earlier_ones(tmp_path, fake_builder, monkeypatch):
+    calls = []
+
+    def flaky_scan(spec, recipe_file, work):
+        calls.append(spec.scene_id)
+        (work / "scan.txt").write_text("planned")
+        return "no luck" if len(calls) == 1 else None
+
+    monkeypatch.setitem(build.SCENE_STAGES, "scan", flaky_scan)
+    out = tmp_path / "data"
+    first = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
+    assert [(r.status, r.detail) for r in first] == [("failed", "scan: no luck")]
+    partial = out / "scenes" / ".tiny-train-00.partial"
+    assert partial.is_dir() and not (out / "scenes" / "tiny-train-00").exists()
+    second = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
+    assert [r.status for r in second] == ["complete"]
+    assert fake_builder.read_text().split() == ["tiny-train-00"]  # the scene stage ran once
+    scene = out / "scenes" / "tiny-train-00"
+    assert (scene / "scan.txt").is_file() and is_complete(scene)
+    assert not any(p.name.startswith(".stage-") for p in scene.iterdir())  # markers do not ship
+
+
+def test_stage_lists_are_checked(tmp_path):
+    with pytest.raises(ValueError, match="must start with 'scene'"):
+        build.build_dataset("mini", tmp_path, stages=("render",))
 
 
 def test_summary_table_counts_failures():
