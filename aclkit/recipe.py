@@ -114,6 +114,52 @@ class RenderParams:
 
 
 @dataclass
+class QAParams:
+    """Dataset QA of a posed stream with pycolmap (``aclkit.qa``): settings and pass thresholds.
+
+    Pixels, centimetres and degrees; "fraction" values lie in [0, 1]. The
+    thresholds are loose enough for real captured data (7-Scenes: KinectFusion
+    poses of the depth camera, approximate colour intrinsics) and far from
+    what a convention error gives (few triangulated points, rotations 180
+    degrees off, centres that no similarity transform fits).
+    """
+
+    max_num_features: int = 4096  # SIFT keypoints per colour frame
+    match_overlap: int = 5  # each frame is matched with this many following frames
+    init_min_tri_angle_deg: float = 8.0  # mapper's initial pair (COLMAP's 16 is too strict for video)
+    seed: int = 0  # pycolmap's RANSAC and mapper seed
+    max_mean_reprojection_error_px: float = 2.0  # triangulation with the given poses
+    min_triangulated_fraction: float = 0.15  # median over frames of triangulated / verified-matched keypoints
+    min_frame_triangulated_fraction: float = 0.02  # a frame below this disagrees with its neighbours' poses
+    min_registered_fraction: float = 0.9  # frames in the largest incremental-mapping model
+    sim3_inlier_threshold_m: float = 0.1  # robust alignment of SfM camera centres to the given ones
+    max_ate_cm: float = 10.0  # RMSE of camera centres after the similarity alignment
+    max_frame_position_error_cm: float = 25.0  # any single frame's centre after alignment
+    max_rotation_error_deg: float = 20.0  # any single frame's orientation after alignment
+    max_rpe_translation_cm: float = 5.0  # mean over consecutive registered pairs
+    max_rpe_rotation_deg: float = 5.0  # mean over consecutive registered pairs
+    min_pair_inliers: int = 50  # verified matches between consecutive frames ("trackable")
+
+
+@dataclass
+class SensorParams:
+    """Optional sensor realism of the basis stream (pipeline.sensor_model); off by default."""
+
+    enabled: bool = False
+    noise_a_m: float = 0.0012  # axial depth noise sigma_z(z) = a + b (z - 0.4)^2, metres
+    noise_b_per_m: float = 0.0019
+    quantisation: float = 2.85e-3  # step of 1/z in 1/m: a 2.85 mm depth step at 1 m, growing as z^2
+    min_range_m: float = 0.4
+    max_range_m: float = 4.5
+    edge_jump_ratio: float = 0.1  # jumps larger than this fraction of the depth lose their far side
+    edge_width_px: int = 2
+    grazing_deg: float = 78.0  # surfaces seen more obliquely than this return nothing
+    dropout: float = 0.002  # fraction of random missing pixels
+    drift_translation_per_m: float = 0.005  # std of centre drift added per metre travelled
+    drift_rotation_deg_per_rad: float = 0.3  # std (deg) of rotation drift added per radian turned
+
+
+@dataclass
 class Splits:
     train: int = 1
     test: int = 1
@@ -131,6 +177,8 @@ class Recipe:
     map: MapParams = field(default_factory=MapParams)
     scan: ScanParams = field(default_factory=ScanParams)
     render: RenderParams = field(default_factory=RenderParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    qa: QAParams = field(default_factory=QAParams)
 
 
 @dataclass(frozen=True)
@@ -257,7 +305,36 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(c.coverage_samples >= 100 and c.coverage_range_m > 0, "scan.coverage_samples", "need >= 100 samples")
     need(r.width > 0 and r.height > 0 and r.focal_px > 0, "render.width", "image size and focal length must be positive")
     need(r.samples >= 1, "render.samples", "must be >= 1")
+    n = recipe.sensor
+    need(0 <= n.min_range_m < n.max_range_m, "sensor.min_range_m", "need 0 <= min_range_m < max_range_m")
+    need(0 <= n.dropout < 1 and 0 < n.grazing_deg <= 90, "sensor.dropout", "dropout in [0, 1), grazing in (0, 90]")
+    need(min(n.noise_a_m, n.noise_b_per_m, n.quantisation, n.drift_translation_per_m,
+             n.drift_rotation_deg_per_rad) >= 0, "sensor.noise_a_m", "noise and drift must be non-negative")
+    validate_qa(recipe.qa, where)
     return recipe
+
+
+def validate_qa(q: QAParams, where: Path | str) -> QAParams:
+    """Range checks of the QA settings (also used by ``aclkit qa`` without a recipe)."""
+
+    def need(ok: bool, key: str, msg: str) -> None:
+        if not ok:
+            raise FormatError(where, f"key 'qa.{key}': {msg}")
+
+    need(q.max_num_features >= 100, "max_num_features", "must be >= 100")
+    need(q.match_overlap >= 1, "match_overlap", "must be >= 1")
+    need(0.0 < q.init_min_tri_angle_deg < 90.0, "init_min_tri_angle_deg", "must lie in (0, 90) degrees")
+    need(q.seed >= 0, "seed", "must be >= 0")
+    need(q.max_mean_reprojection_error_px > 0, "max_mean_reprojection_error_px", "must be > 0")
+    for key in ("min_triangulated_fraction", "min_frame_triangulated_fraction", "min_registered_fraction"):
+        need(0.0 <= getattr(q, key) <= 1.0, key, "must lie in [0, 1]")
+    for key in ("sim3_inlier_threshold_m", "max_ate_cm", "max_frame_position_error_cm",
+                "max_rpe_translation_cm"):
+        need(getattr(q, key) > 0, key, "must be > 0")
+    for key in ("max_rotation_error_deg", "max_rpe_rotation_deg"):
+        need(0.0 < getattr(q, key) <= 180.0, key, "must lie in (0, 180] degrees")
+    need(q.min_pair_inliers >= 0, "min_pair_inliers", "must be >= 0")
+    return q
 
 
 def available_recipes() -> list[str]:

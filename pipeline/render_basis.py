@@ -13,6 +13,10 @@ OpenImageDenoise. Per frame it writes, via ``aclkit.scene_format``:
 * pose: ``world_from_cam`` (OpenCV), the Blender camera being that pose times
   ``diag(1, -1, -1, 1)``.
 
+With the recipe's ``sensor.enabled`` (off by default), depth gets structured-
+light noise and holes and the recorded poses drift (``pipeline.sensor_model``);
+the true poses are then kept in ``truth.json`` beside the frames.
+
 Frames already written (pose file present) are skipped, so an interrupted
 render resumes. The sparse stream links every other keyframe of the dense one.
 """
@@ -20,6 +24,7 @@ render resumes. The sparse stream links every other keyframe of the dense one.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import sys
@@ -32,10 +37,12 @@ from tqdm import tqdm
 
 from aclkit import fileio
 from aclkit.conventions import Intrinsics, blender_camera_from_opencv
-from aclkit.recipe import RenderParams, load_recipe
+from aclkit.recipe import RenderParams, SensorParams, derive_seed, load_recipe
 from aclkit.scene_format import Frame, SceneLayout, frame_paths, list_frames, read_intrinsics, write_frame, write_intrinsics
+from pipeline.sensor_model import drifted_poses, noisy_depth
 
 CAMERA_NAME = "basis-camera"
+SENSOR_SEED_STREAM = 5  # derive_seed(scan seed, this, ...) seeds the sensor model
 SENSOR_WIDTH_MM = 36.0
 NO_HIT_DEPTH = 1e9  # Cycles writes a huge depth (about 1e10) where a ray meets nothing
 
@@ -124,6 +131,12 @@ def render_stream(scene_dir: Path | str, recipe_path: str) -> dict:
     write_intrinsics(dense / "intrinsics.yaml", intr)
     done = set(list_frames(dense))
     todo = [k for k in plan["keyframes"] if k["name"] not in done]
+    recorded = recorded_poses(plan, recipe.sensor)
+    if recipe.sensor.enabled:
+        fileio.write_json(dense / "truth.json", {
+            "note": "frame-*.pose.txt hold the drifted (recorded) poses; these are the true ones",
+            "sensor": dataclasses.asdict(recipe.sensor),
+            "world_from_cam_true": {k["name"]: k["world_from_cam"] for k in plan["keyframes"]}})
 
     seconds = []
     if todo:
@@ -147,8 +160,12 @@ def render_stream(scene_dir: Path | str, recipe_path: str) -> dict:
                 seconds.append(time.perf_counter() - start)
                 depth = _read_written_depth(work)
                 depth[(depth >= NO_HIT_DEPTH) | (depth > recipe.render.max_depth_m) | ~np.isfinite(depth)] = 0.0
+                if recipe.sensor.enabled:
+                    index = int(key["name"].split("-")[1])
+                    rng = np.random.default_rng(derive_seed(plan["seed"], SENSOR_SEED_STREAM, index))
+                    depth = noisy_depth(depth, intr, recipe.sensor, rng)
                 color = fileio.read_color(colour_png, (intr.height, intr.width))
-                write_frame(dense, Frame(key["name"], color, depth, pose))
+                write_frame(dense, Frame(key["name"], color, depth, recorded[key["name"]]))
         finally:
             shutil.rmtree(work, ignore_errors=True)
 
@@ -157,11 +174,23 @@ def render_stream(scene_dir: Path | str, recipe_path: str) -> dict:
     return {"rendered": len(todo), "skipped": len(done), "seconds_per_frame": seconds}
 
 
+def recorded_poses(plan: dict, sensor: SensorParams) -> dict[str, np.ndarray]:
+    """The pose written for each keyframe: the true one, or with SLAM-like drift when the sensor model is on."""
+    true = [np.asarray(k["world_from_cam"], dtype=np.float64) for k in plan["keyframes"]]
+    if sensor.enabled:
+        true = drifted_poses(true, sensor, np.random.default_rng(derive_seed(plan["seed"], SENSOR_SEED_STREAM)))
+    return {k["name"]: pose for k, pose in zip(plan["keyframes"], true)}
+
+
 def link_sparse(dense: Path, sparse: Path, names: list[str]) -> None:
     """The sparse stream: the listed dense frames, hard-linked (copied across file systems)."""
     sparse.mkdir(parents=True, exist_ok=True)
     fileio.write_yaml(sparse / "intrinsics.yaml", fileio.read_yaml(dense / "intrinsics.yaml"))
     read_intrinsics(sparse / "intrinsics.yaml")
+    if (dense / "truth.json").is_file():
+        truth = fileio.read_json(dense / "truth.json")
+        truth["world_from_cam_true"] = {n: truth["world_from_cam_true"][n] for n in names}
+        fileio.write_json(sparse / "truth.json", truth)
     for name in names:
         src, dst = frame_paths(dense, name), frame_paths(sparse, name)
         for kind in ("color", "depth_exr", "depth_png", "pose"):  # pose last: the frame exists when it does

@@ -82,3 +82,29 @@ def test_rerun_resumes_and_sparse_stream_links_every_other_frame(rendered):
     b = frame_paths(sparse, plan["sparse_keyframes"][0])["color"]
     assert a.read_bytes() == b.read_bytes()
     assert not any(p.name.startswith(".render-") for p in dense.iterdir())  # scratch folder removed
+
+
+def test_sensor_model_records_drifted_poses_and_keeps_the_truth(rendered, tmp_path):
+    import shutil
+
+    layout, recipe, plan, _ = rendered
+    root = tmp_path / "noisy"
+    shutil.copytree(layout.root, root, ignore=shutil.ignore_patterns("seq-*"))
+    small = dict(plan, keyframes=plan["keyframes"][:3], sparse_keyframes=[plan["keyframes"][0]["name"]])
+    fileio.write_json(SceneLayout(root).scan_plan, small)
+    noisy_recipe = tmp_path / "noisy.yaml"
+    data = yaml.safe_load(recipe.read_text())
+    data["sensor"] = {"enabled": True, "drift_translation_per_m": 0.05}
+    noisy_recipe.write_text(yaml.safe_dump(data))
+    proc = render(root, noisy_recipe)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    stream = SceneLayout(root).stream(plan["stream"])
+    truth = fileio.read_json(stream / "truth.json")["world_from_cam_true"]
+    intr, frames = read_stream(stream)
+    assert [f.name for f in frames] == list(truth)
+    np.testing.assert_array_equal(frames[0].world_from_cam, np.array(truth[frames[0].name]))  # SLAM origin
+    assert any(not np.allclose(f.world_from_cam, np.array(truth[f.name])) for f in frames[1:])
+    clean = read_stream(layout.stream(plan["stream"]))[1]
+    assert all(((f.depth == 0).mean() > (c.depth == 0).mean()) for f, c in zip(frames, clean))  # holes
+    assert set(fileio.read_json(SceneLayout(root).stream(plan["sparse_stream"]) / "truth.json")
+               ["world_from_cam_true"]) == {plan["keyframes"][0]["name"]}
