@@ -81,7 +81,7 @@ class ScanParams:
     keyframe_translation_m: float = 0.5
     keyframe_rotation_deg: float = 60.0
     camera_height: str = "agent"  # "agent" (1 m plane) or "standing" (~1.5 m)
-    coverage_target: float = 0.8  # fraction of scene surface seen by some keyframe
+    coverage_target: float = 0.6  # fraction of the observable surface (pipeline.coverage) seen by some keyframe
     sparse: bool = True  # also write the every-other-keyframe variant
     # How the operator walks (pipeline.scan_trajectory).
     viewpoint_spacing_m: float = 1.5  # places the tour visits, spread over the free space

@@ -2,8 +2,9 @@
 
 Reads the scene's traversable map and mesh, plans the operator's walk
 (``pipeline.scan_trajectory``), takes keyframes, and keeps keyframes in walking
-order until the measured surface coverage reaches the recipe's target, so the
-scan "roughly covers" the scene without seeing all of it. Writes
+order until the measured coverage of the observable surface (see
+``pipeline.coverage``) reaches the recipe's target, so the scan "roughly
+covers" the scene without seeing all of it. Writes
 ``basis/scan.json`` (and a top-view picture ``basis/scan.png``); the renderer
 stage turns the keyframes into RGB-D frames.
 """
@@ -11,6 +12,7 @@ stage turns the keyframes into RGB-D frames.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from pathlib import Path
 
@@ -20,11 +22,13 @@ from aclkit import fileio
 from aclkit.conventions import Intrinsics
 from aclkit.recipe import Recipe, ScanParams, derive_seed, load_recipe
 from aclkit.scene_format import SceneLayout, read_traversable_map, stream_name
-from pipeline.coverage import cumulative_coverage, sample_surface, truncate_to_target
+from pipeline.coverage import cumulative_coverage, observable_points, sample_surface, truncate_to_target
 from pipeline.scan_trajectory import plan_trajectory, select_keyframes, sparse_keyframes
 
 COVERAGE_SCALE = 0.25  # coverage is measured on quarter-resolution depth: ample for a surface fraction
 SCAN_SEED_STREAM = 4  # derive_seed(scene seed, this) seeds the scan, independent of the scene's own draws
+DENSIFY_ATTEMPTS = 4  # tours planned with ever closer viewpoints when the coverage target is out of reach
+DENSIFY_FACTOR = 0.7
 
 
 def plan_basis_scan(scene_dir: Path | str, recipe: Recipe, seed: int, overwrite: bool = False) -> dict:
@@ -37,18 +41,30 @@ def plan_basis_scan(scene_dir: Path | str, recipe: Recipe, seed: int, overwrite:
     params: ScanParams = recipe.scan
     rng = np.random.default_rng(derive_seed(seed, SCAN_SEED_STREAM))
     tmap = read_traversable_map(layout.traversable_map)
-    traj = plan_trajectory(tmap, params, rng)
-    keys = select_keyframes(traj, params.keyframe_translation_m, params.keyframe_rotation_deg)
-
     intr = Intrinsics(recipe.render.width, recipe.render.height, recipe.render.focal_px, recipe.render.focal_px,
                       recipe.render.width / 2.0, recipe.render.height / 2.0)
     small = intr.scaled(COVERAGE_SCALE)
     vertices, triangles, _ = fileio.read_mesh_ply(layout.mesh)
     points = sample_surface(vertices, triangles, params.coverage_samples, rng)
     renderer = MitsubaRenderer(layout.mesh, small)
-    poses = traj.poses(keys)
-    cumulative = cumulative_coverage(points, poses, lambda p: renderer.render(p).depth, small,
-                                     params.coverage_range_m, params.coverage_depth_tolerance_m)
+    depth_at = lambda p: renderer.render(p).depth  # noqa: E731
+
+    # Densify the tour until walking all of it would reach the coverage target.
+    spacing = params.viewpoint_spacing_m
+    observable = None
+    for attempt in range(DENSIFY_ATTEMPTS):
+        traj = plan_trajectory(tmap, dataclasses.replace(params, viewpoint_spacing_m=spacing), rng)
+        keys = select_keyframes(traj, params.keyframe_translation_m, params.keyframe_rotation_deg)
+        if observable is None:
+            observable = observable_points(points, tmap, float(np.median(traj.positions[:, 2])), depth_at, small,
+                                           params.coverage_range_m, params.coverage_depth_tolerance_m)
+            if not observable.any():
+                raise ValueError(f"{layout.root}: no surface is observable from the traversable map")
+        cumulative = cumulative_coverage(points[observable], traj.poses(keys), depth_at, small,
+                                         params.coverage_range_m, params.coverage_depth_tolerance_m)
+        if cumulative[-1] >= params.coverage_target or attempt == DENSIFY_ATTEMPTS - 1:
+            break
+        spacing *= DENSIFY_FACTOR
     n_keep = truncate_to_target(cumulative, params.coverage_target)
     keys = keys[:n_keep]
     dense_name = stream_name(params.keyframe_translation_m, params.keyframe_rotation_deg)
@@ -62,13 +78,15 @@ def plan_basis_scan(scene_dir: Path | str, recipe: Recipe, seed: int, overwrite:
                        "world_from_cam": traj.pose(int(k)).tolist()} for i, k in enumerate(keys)],
         "sparse_keyframes": [f"frame-{i:06d}" for i in sparse_keyframes(np.arange(len(keys)))]
         if params.sparse else [],
-        "coverage": float(cumulative[n_keep - 1]),
+        "coverage": float(cumulative[n_keep - 1]),  # of the observable surface
+        "observable_surface_fraction": float(observable.mean()),
         "coverage_target": params.coverage_target,
         "coverage_full_tour": float(cumulative[-1]),
         "keyframes_full_tour": int(len(cumulative)),
         "trajectory_length_m": round(float(np.linalg.norm(np.diff(traj.positions[: keys[-1] + 1, :2], axis=0),
                                                           axis=1).sum()), 3),
         "viewpoints": traj.viewpoints.round(3).tolist(),
+        "viewpoint_spacing_m": round(spacing, 4),
         "seed": int(seed),
     }
     draw_scan(layout.scan_plan.with_suffix(".png"), tmap, traj, keys)

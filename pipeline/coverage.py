@@ -3,8 +3,13 @@
 Surface points are sampled uniformly by area from the scene mesh; a point is
 seen by a pose when it lies in the image, in front of the camera within the
 sensor's range, and the depth rendered at its pixel agrees with its own depth
-(so occluded points do not count). Coverage is the fraction of points seen
-by at least one pose.
+(so occluded points do not count).
+
+Coverage is measured against the *observable* surface: the points that some
+camera at the scan's height, anywhere on the traversable map and looking in
+any direction, can see. (A level camera 1 m above the floor never sees the
+top of a wardrobe or the floor under a bed; counting those would make every
+target unreachable.)
 """
 
 from __future__ import annotations
@@ -59,3 +64,19 @@ def truncate_to_target(cumulative: np.ndarray, target: float) -> int:
     """Number of leading poses needed to reach ``target`` coverage (all of them if never reached)."""
     reached = np.nonzero(cumulative >= target)[0]
     return int(reached[0]) + 1 if len(reached) else len(cumulative)
+
+
+def observable_points(points: np.ndarray, tmap, height: float, render_depth, intr: Intrinsics,
+                      max_range: float, tolerance: float, spacing: float = 0.5, headings: int = 12) -> np.ndarray:
+    """(N,) bool: points seen from a grid of free positions (every ``spacing`` metres) x ``headings`` yaws."""
+    from aclkit.conventions import world_from_cam_look
+
+    step = max(1, int(round(spacing / tmap.resolution)))
+    rows, cols = np.nonzero(tmap.free[::step, ::step])
+    cells = np.stack([rows * step, cols * step], axis=1)
+    seen = np.zeros(len(points), dtype=bool)
+    for xy in tmap.cell_to_world(cells):
+        for yaw in np.arange(headings) * (2 * np.pi / headings):
+            pose = world_from_cam_look(np.array([xy[0], xy[1], height]), float(yaw))
+            seen |= seen_by(points, pose, render_depth(pose), intr, max_range, tolerance)
+    return seen

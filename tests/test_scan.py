@@ -150,3 +150,22 @@ def test_plan_basis_scan_reaches_the_target_then_stops(box_scene):
     mtime = layout.scan_plan.stat().st_mtime_ns
     assert plan_basis_scan(layout.root, recipe, seed=11) == plan and layout.scan_plan.stat().st_mtime_ns == mtime
     assert plan_basis_scan(layout.root, recipe, seed=11, overwrite=True) == plan
+
+
+def test_observable_surface_excludes_what_a_level_camera_never_sees(tmp_path):
+    from aclkit.conventions import Intrinsics
+    from pipeline.coverage import observable_points
+    from policy.renderer import MitsubaRenderer
+
+    fileio.write_mesh_ply(tmp_path / "room.ply", *box_room((4.0, 3.0, 2.5), spacing=0.25))
+    intr = Intrinsics(80, 60, 60.0, 60.0, 40.0, 30.0)
+    renderer = MitsubaRenderer(tmp_path / "room.ply", intr)
+    free = np.zeros((60, 80), bool)
+    free[20:40, 30:50] = True  # a 1 x 1 m patch in the middle of the room
+    tmap = TraversableMap(free, RES, (0.0, 0.0))
+    pts = np.array([[2.0, 0.0, 1.0],    # wall at camera height: observable
+                    [0.0, 1.5, 1.2],    # another wall: observable
+                    [2.0, 1.5, 2.5],    # ceiling straight above: outside a level camera's view
+                    [2.0, 1.5, 0.0]])   # floor under the camera: likewise
+    seen = observable_points(pts, tmap, 1.0, lambda p: renderer.render(p).depth, intr, 5.0, 0.05)
+    assert seen.tolist() == [True, True, False, False]

@@ -22,7 +22,7 @@ map:
 scan:
   keyframe_translation_m: 0.5
   keyframe_rotation_deg: 60.0
-  coverage_target: 0.8
+  coverage_target: 0.6
 render:
   width: 640
   height: 480

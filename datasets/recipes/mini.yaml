@@ -21,7 +21,7 @@ map:
 scan:
   keyframe_translation_m: 0.5
   keyframe_rotation_deg: 60.0
-  coverage_target: 0.8
+  coverage_target: 0.6
 render:
   width: 320
   height: 240
