@@ -111,6 +111,7 @@ class RenderParams:
     adaptive_threshold: float = 0.05
     denoise: bool = True
     max_depth_m: float = 10.0  # farther surfaces are written as invalid (0)
+    seed: int = 0  # Cycles' sampling seed (same seed, same noise: renders are reproducible)
 
 
 @dataclass

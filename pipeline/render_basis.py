@@ -52,6 +52,7 @@ def configure_cycles(bpy, scene, params: RenderParams) -> None:
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = params.samples
+    scene.cycles.seed = params.seed
     scene.cycles.use_adaptive_sampling = True
     scene.cycles.adaptive_threshold = params.adaptive_threshold
     scene.cycles.use_denoising = params.denoise
