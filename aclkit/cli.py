@@ -127,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="7-Scenes only: code for invalid depth (default 65535, as the original release)")
     s.set_defaults(func=cmd_export)
 
+    from aclkit import qa  # registers its own sub-command and options
+
+    qa.add_parser(sub)
+
     s = sub.add_parser("bench", help="run benchmarks; each writes benchmarks/results/<name>.json")
     s.add_argument("names", nargs="*", help="benchmark names (default: all)")
     s.set_defaults(func=cmd_bench)

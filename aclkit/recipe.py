@@ -49,6 +49,7 @@ class SceneParams:
     doorway_height_m: float = 2.1
     extra_door_probability: float = 0.3  # a door beyond the spanning tree between two adjacent rooms
     small_exit_probability: float = 0.0  # a room whose only exit is a minimum-width door
+    window_probability: float = 0.5  # per exterior wall of a room: a window (a daylight area light)
     textureless_wall_fraction: float = 0.7  # fraction of wall area in plain paint
     repetition: float = 0.5  # 0..1: how often furniture comes in identical rows/grids
     similar_rooms_probability: float = 0.3  # two rooms share the same furniture set
@@ -132,6 +133,7 @@ class QAParams:
     max_mean_reprojection_error_px: float = 2.0  # triangulation with the given poses
     min_triangulated_fraction: float = 0.15  # median over frames of triangulated / verified-matched keypoints
     min_frame_triangulated_fraction: float = 0.02  # a frame below this disagrees with its neighbours' poses
+    max_depth_ratio_error: float = 0.25  # |median triangulated / measured depth - 1| (7-Scenes: 0.13, unregistered)
     min_registered_fraction: float = 0.9  # frames in the largest incremental-mapping model
     sim3_inlier_threshold_m: float = 0.1  # robust alignment of SfM camera centres to the given ones
     max_ate_cm: float = 10.0  # RMSE of camera centres after the similarity alignment
@@ -274,7 +276,8 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(0 < s.area_min_m2 <= s.area_max_m2, "scene.area_min_m2", "need 0 < area_min_m2 <= area_max_m2")
     need(0 < s.wall_height_min <= s.wall_height_max, "scene.wall_height_min", "need 0 < min <= max")
     need(0.8 <= s.doorway_width_min <= s.doorway_width_max, "scene.doorway_width_min", "doorways are at least 0.8 m")
-    for key in ("small_exit_probability", "textureless_wall_fraction", "repetition", "similar_rooms_probability", "clutter"):
+    for key in ("small_exit_probability", "window_probability", "textureless_wall_fraction", "repetition",
+                "similar_rooms_probability", "clutter"):
         need(0.0 <= getattr(s, key) <= 1.0, f"scene.{key}", "must lie in [0, 1]")
     need(s.max_attempts >= 1, "scene.max_attempts", "must be >= 1")
     for key in ("area_mean_train_m2", "area_mean_test_m2"):
@@ -327,6 +330,7 @@ def validate_qa(q: QAParams, where: Path | str) -> QAParams:
     need(0.0 < q.init_min_tri_angle_deg < 90.0, "init_min_tri_angle_deg", "must lie in (0, 90) degrees")
     need(q.seed >= 0, "seed", "must be >= 0")
     need(q.max_mean_reprojection_error_px > 0, "max_mean_reprojection_error_px", "must be > 0")
+    need(0.0 < q.max_depth_ratio_error < 1.0, "max_depth_ratio_error", "must lie in (0, 1)")
     for key in ("min_triangulated_fraction", "min_frame_triangulated_fraction", "min_registered_fraction"):
         need(0.0 <= getattr(q, key) <= 1.0, key, "must lie in [0, 1]")
     for key in ("sim3_inlier_threshold_m", "max_ate_cm", "max_frame_position_error_cm",
