@@ -29,6 +29,8 @@ from aclkit.conventions import PoseError, check_rigid
 DEPTH_PNG_SCALE = 1000.0  # uint16 depth PNGs hold millimetres
 DEPTH_PNG_MAX_M = 65.534  # deeper values are written as 0 (invalid)
 EXR_DEPTH_CHANNEL = "Z"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 class FormatError(ValueError):
@@ -57,6 +59,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual permissions
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -188,3 +189,10 @@ def test_partial_manifest_ignores_unlisted_files(tmp_path):
     assert json.loads((tmp_path / "manifest.json").read_text())["kind"] == "dataset"
     (tmp_path / "a.txt").write_text("changed")
     assert not is_complete(tmp_path)
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    fileio.write_text(tmp_path / "a.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask

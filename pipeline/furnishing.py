@@ -1,0 +1,209 @@
+"""Furnishing rooms: which furniture a room gets, and placing it without intersections.
+
+Placement rules (all boxes world frame, metres):
+
+* wall groups stand with their back against a wall, clear of the skirting;
+  hung groups (pictures) hang flat on a wall at eye height;
+* free-standing groups (tables with chairs, pillars) keep
+  ``furniture_clearance_m`` from walls and from every other piece, so the
+  agent can walk around them; they are placed right after the room's main
+  piece (bed, sofa, desk), as they need the most room;
+* flat groups (rugs) may lie anywhere their footprint touches no other part;
+* nothing enters a doorway's keep-out box (the opening, its casings and
+  ``doorway_clearance_m`` into each room) nor stands or hangs in front of a
+  window;
+* no part of one object overlaps a part of another (touching is allowed).
+
+A group that finds no valid spot in its tries is left out; the plan records
+only what was placed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aclkit.recipe import SceneParams
+from pipeline.floorplan import SIDES, SKIRTING_DEPTH_M, FloorPlan, Room
+from pipeline.furniture import Group, TemplateFactory, dining_set, picture_row, pillar_row, single
+from pipeline.geometry import Box, quarter_turn_box, union_box
+
+# The quarter turns that put a template's back (local +y) against each wall.
+TURNS_FOR_SIDE = {"N": 0, "W": 1, "S": 2, "E": 3}
+WALL_GAP_M = SKIRTING_DEPTH_M + 0.005  # wall furniture stands just clear of the skirting
+PLACEMENT_TRIES = 40
+ROOM_PROGRAMS = ("bedroom", "living", "dining", "office")
+
+
+@dataclass
+class PlacedObject:
+    """One placed template instance; ``template`` is shared by identical copies."""
+
+    name: str
+    kind: str
+    template: str
+    room: int
+    mount: str
+    parts: list[tuple[Box, str]]  # world boxes and material names
+    repeated_parts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def bounds(self) -> Box:
+        return union_box([b for b, _ in self.parts])
+
+
+def _group_in_frame(group: Group, turns: int) -> list[list[tuple[Box, str]]]:
+    """Member parts of ``group`` turned by ``turns`` and anchored at the origin."""
+    members = group.member_parts()
+    b = group.bounds
+    w, d = b.size[0], b.size[1]
+    return [[(quarter_turn_box(box.translated(-b.lo[0], -b.lo[1]), turns, w, d), m) for box, m in parts]
+            for parts in members]
+
+
+class RoomFurnisher:
+    """Places groups into one room of a floor plan, checking every rule of the module docstring."""
+
+    def __init__(self, plan: FloorPlan, params: SceneParams, placed: list[PlacedObject]) -> None:
+        self.plan = plan
+        self.params = params
+        self.placed = placed  # shared across rooms: every placed object of the scene
+        self.keep_out = [d.keep_out_box(params.doorway_clearance_m, max(r.height for r in plan.rooms))
+                         for d in plan.doorways]
+        self.keep_out += [wd.keep_out_box(plan.rooms[wd.room]) for wd in plan.windows]
+
+    def _ok(self, room: Room, parts: list[tuple[Box, str]], mount: str) -> bool:
+        # Floor-standing pieces stay clear of the skirting; hung ones sit above it, flat on the wall.
+        inset = 0.0 if mount == "hung" else SKIRTING_DEPTH_M
+        inner = Box((room.x0 + inset, room.y0 + inset, 0.0), (room.x1 - inset, room.y1 - inset, room.height))
+        bounds = union_box([b for b, _ in parts])
+        if not inner.contains(bounds):
+            return False
+        if any(bounds.overlaps(k) for k in self.keep_out):
+            return False
+        if mount == "free":
+            c = self.params.furniture_clearance_m
+            if not (room.x0 + c <= bounds.lo[0] and bounds.hi[0] <= room.x1 - c
+                    and room.y0 + c <= bounds.lo[1] and bounds.hi[1] <= room.y1 - c):
+                return False
+            if any(bounds.overlaps_xy(o.bounds, c) for o in self.placed if o.mount != "flat"):
+                return False
+        elif mount in ("wall", "hung"):
+            c = self.params.furniture_clearance_m
+            if any(bounds.overlaps_xy(o.bounds, c) for o in self.placed if o.mount == "free"):
+                return False
+        for o in self.placed:
+            if not bounds.overlaps(o.bounds):
+                continue
+            if any(b.overlaps(ob) for b, _ in parts for ob, _ in o.parts):
+                return False
+        return True
+
+    def place(self, room: Room, group: Group, rng: np.random.Generator, hang_z: float = 0.0) -> list[PlacedObject]:
+        """Try to place ``group`` in ``room``; returns the placed objects (empty when no spot is valid)."""
+        for _ in range(PLACEMENT_TRIES):
+            if group.mount in ("wall", "hung"):
+                side = SIDES[int(rng.integers(0, 4))]
+                turns = TURNS_FOR_SIDE[side]
+                members = _group_in_frame(group, turns)
+                gb = union_box([b for parts in members for b, _ in parts])
+                along = gb.size[0] if turns % 2 == 0 else gb.size[1]
+                length = room.side_length(side)
+                if along > length - 0.1:
+                    continue
+                s = float(rng.uniform(0.05, length - along - 0.05))
+                o, u, n = room.wall_frame(side)
+                gap = WALL_GAP_M if group.mount == "wall" else 0.0
+                depth = gb.size[1] if turns % 2 == 0 else gb.size[0]
+                p0, p1 = o + u * s + n * gap, o + u * (s + along) + n * (gap + depth)
+                lo = np.minimum(p0, p1)
+                dz = hang_z if group.mount == "hung" else 0.0
+                offset = (float(lo[0]), float(lo[1]), dz)
+            else:
+                turns = int(rng.integers(0, 4))
+                members = _group_in_frame(group, turns)
+                gb = union_box([b for parts in members for b, _ in parts])
+                sx, sy = gb.size[0], gb.size[1]
+                if sx > room.x1 - room.x0 - 0.1 or sy > room.y1 - room.y0 - 0.1:
+                    continue
+                offset = (float(rng.uniform(room.x0, room.x1 - sx)), float(rng.uniform(room.y0, room.y1 - sy)), 0.0)
+            world = [[(b.translated(*offset), m) for b, m in parts] for parts in members]
+            flat = [p for parts in world for p in parts]
+            if not self._ok(room, flat, group.mount):
+                continue
+            out = []
+            for member, parts in zip(group.members, world):
+                t = member.template
+                count = sum(o.template == t.key for o in self.placed)
+                obj = PlacedObject(f"{t.key}-{count}", t.kind, t.key, room.index, group.mount, parts, dict(t.repeated_parts))
+                self.placed.append(obj)
+                out.append(obj)
+            return out
+        return []
+
+
+@dataclass
+class RoomRequest:
+    """What one room should get: its program and the groups, in placement order."""
+
+    program: str
+    groups: list[tuple[Group, float]]  # (group, hanging height of its lower edge for hung groups)
+
+
+def request_furniture(factory: TemplateFactory, room: Room, rng: np.random.Generator) -> RoomRequest:
+    """Choose a room program and build its furniture groups, in placement order."""
+    p = factory
+    short_side = min(room.x1 - room.x0, room.y1 - room.y0)
+    # A dining set needs about 2 m plus walking space around it.
+    programs = ROOM_PROGRAMS if short_side >= 3.3 else tuple(q for q in ROOM_PROGRAMS if q != "dining")
+    program = programs[int(rng.integers(0, len(programs)))]
+    big = room.area > 14.0
+    wall: list[Group] = []
+    free: list[Group] = []
+    if program == "bedroom":
+        wall.append(single(p.bed(rng), "wall"))
+        wall.append(single(p.cabinet(rng, tall=True), "wall"))
+        if big:
+            wall.append(single(p.desk(rng), "wall"))
+    elif program == "living":
+        wall.append(single(p.sofa(rng), "wall"))
+        wall.append(single(p.shelf(rng), "wall"))
+        free.append(single(p.coffee_table(rng), "free"))
+        if big:
+            wall.append(single(p.cabinet(rng), "wall"))
+    elif program == "dining":
+        free.append(dining_set(p, rng))
+        wall.append(single(p.cabinet(rng), "wall"))
+    else:  # office: identical desks and shelves when repetition is high
+        desk = p.desk(rng)
+        shelf = p.shelf(rng)
+        identical = rng.uniform() < p.repetition
+        wall += [single(desk, "wall"), single(desk if identical else p.desk(rng), "wall"), single(shelf, "wall")]
+        if big:
+            wall.append(single(shelf if identical else p.shelf(rng), "wall"))
+    # A row of identical pillars in a large room (placed before the other free-standing pieces).
+    if big and rng.uniform() < p.repetition * 0.6:
+        free.insert(0, pillar_row(p, rng, int(rng.integers(2, 4)), room.height - 1e-3))
+    # Large rooms get a free-standing table as well.
+    if big and program in ("living", "office") and rng.uniform() < 0.6:
+        free.append(dining_set(p, rng) if short_side >= 3.3 and rng.uniform() < 0.5 else single(p.coffee_table(rng), "free"))
+    # More storage along longer walls; plants and lamps with clutter.
+    for _ in range(int(rng.binomial(int(room.area // 6), 0.5))):
+        wall.append(single(p.shelf(rng) if rng.uniform() < 0.5 else p.cabinet(rng), "wall"))
+    for _ in range(int(rng.binomial(2 + int(big), p.clutter))):
+        wall.append(single(p.plant(rng) if rng.uniform() < 0.5 else p.lamp(rng), "wall"))
+    hung: list[tuple[Group, float]] = []
+    if rng.uniform() < p.repetition:
+        g = picture_row(p, rng, int(rng.integers(3, 5)))
+    else:
+        g = picture_row(p, rng, 1)
+    hung.append((g, float(rng.uniform(1.25, 1.45))))
+    for _ in range(int(rng.integers(0, 2))):
+        hung.append((picture_row(p, rng, 1), float(rng.uniform(1.2, 1.5))))
+    flat = [single(p.rug(rng), "flat")] if rng.uniform() < 0.6 else []
+    # The room's main piece (bed, sofa, desk) first, then the big free-standing groups (they need the
+    # most room), then the other wall pieces, pictures, and rugs in what is left.
+    main, rest = (wall[:1], wall[1:]) if program != "dining" else ([], wall)
+    groups = [(g, 0.0) for g in main + free + rest] + hung + [(g, 0.0) for g in flat]
+    return RoomRequest(program, groups)
