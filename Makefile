@@ -17,13 +17,18 @@ STAMP := $(VENV)/.installed-$(SETUP_HASH)
 RECIPE ?= mini
 OUT ?=
 BENCH ?=
+MAP ?=
+QUERY ?=
+FOCAL ?=
 
-.PHONY: help install dataset test bench clean-venv
+.PHONY: help install dataset test bench relocalise forest clean-venv
 
 help:
 	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>]  build a dataset (installs on first use)"
 	@echo "make test                                       run the test suite (installs on first use)"
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
+	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
+	@echo "make forest                                     retrain the shipped forest (policy/artifacts)"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
 
 install: $(STAMP)
@@ -49,6 +54,13 @@ test: install
 
 bench: install
 	$(VENV)/bin/aclkit bench $(BENCH)
+
+relocalise: install
+	@test -n "$(MAP)" -a -n "$(QUERY)" -a -n "$(OUT)" || { echo "usage: make relocalise MAP=<folder> QUERY=<folder> OUT=<folder> [FOCAL=<px>]"; exit 2; }
+	$(VENV)/bin/aclkit relocalise --map $(MAP) --query $(QUERY) --out $(OUT) $(if $(FOCAL),--focal $(FOCAL))
+
+forest: install
+	$(PY) -m policy.forest
 
 clean-venv:
 	rm -rf $(VENV)

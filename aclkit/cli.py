@@ -127,9 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="7-Scenes only: code for invalid depth (default 65535, as the original release)")
     s.set_defaults(func=cmd_export)
 
-    from aclkit import qa  # registers its own sub-command and options
+    from aclkit import qa  # these register their own sub-commands and options
+    from policy import relocalise_tool
 
     qa.add_parser(sub)
+    relocalise_tool.add_parser(sub)
 
     s = sub.add_parser("bench", help="run benchmarks; each writes benchmarks/results/<name>.json")
     s.add_argument("names", nargs="*", help="benchmark names (default: all)")

@@ -120,12 +120,25 @@ class Open3DRenderer:
     """The same frames by Open3D ray casting (Embree): a cross-check and a fallback."""
 
     def __init__(self, mesh_path: Path | str, intr: Intrinsics, supersample: int = 1, max_depth: float = math.inf):
+        self._setup(*read_mesh_ply(mesh_path), intr, supersample, max_depth)
+
+    @classmethod
+    def from_mesh(cls, mesh, intr: Intrinsics, supersample: int = 1, max_depth: float = math.inf) -> "Open3DRenderer":
+        """From an Open3D legacy ``TriangleMesh`` (e.g. the fused scene model; grey where it has no colours)."""
+        vertices = np.asarray(mesh.vertices)
+        colors = (np.rint(np.asarray(mesh.vertex_colors) * 255).astype(np.uint8) if mesh.has_vertex_colors()
+                  else np.full(vertices.shape, 128, np.uint8))
+        self = cls.__new__(cls)
+        self._setup(vertices, np.asarray(mesh.triangles, dtype=np.int32), colors, intr, supersample, max_depth)
+        return self
+
+    def _setup(self, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, intr: Intrinsics,
+               supersample: int, max_depth: float) -> None:
         import open3d as o3d
 
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.o3d = o3d
-        vertices, triangles, colors = read_mesh_ply(mesh_path)
         self._tris = triangles
         self._colors = colors.astype(np.float32)
         self.scene = o3d.t.geometry.RaycastingScene()
