@@ -301,3 +301,25 @@ def test_import_fused_7scenes_kitchen(tmp_path):
     iv, fi, _ = read_mesh_ply(layout.mesh)
     dist = clearance_by_rays(tmap, iv, fi, np.array([0.15, 0.6, 1.2, 1.9]), np.random.Generator(np.random.PCG64(3)))
     assert dist.min() >= params.agent_radius_m
+
+
+def test_gltf_import_keeps_geometry_and_colours(two_room_scene, tmp_path):
+    import open3d as o3d
+
+    recipe, built = two_room_scene
+    m = built.mesh
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices.astype(np.float64)),
+                                     o3d.utility.Vector3iVector(m.faces.astype(np.int32)))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(m.colors / 255.0)
+    src = tmp_path / "scan.gltf"  # (Open3D 0.20 writes .glb files that it cannot read back itself)
+    assert o3d.io.write_triangle_mesh(str(src), mesh)
+    meta = import_mesh(src, tmp_path / "scene", "gltf-scan", map_params=recipe.map)
+    layout = SceneLayout(tmp_path / "scene")
+    assert verify_manifest(layout.root) == [] and meta.scene_id == "gltf-scan"
+    iv, it, ic = read_mesh_ply(layout.mesh)
+    assert len(it) == len(m.faces)
+    # glTF may reorder vertices: compare the sets of (position, colour) rows.
+    key = lambda v, c: {tuple(np.round(p, 3)) + tuple(int(x) for x in col) for p, col in zip(v, c)}  # noqa: E731
+    assert key(iv, ic) == key(m.vertices, m.colors)
+    free = read_traversable_map(layout.traversable_map).free.sum()
+    assert free == pytest.approx(built.map_result.tmap.free.sum(), rel=0.02)
