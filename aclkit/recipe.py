@@ -108,9 +108,12 @@ class RenderParams:
     width: int = 640
     height: int = 480
     focal_px: float = 480.0
-    samples: int = 4
+    # Measured (benchmarks/results/basis_render.json, 640x480, 2 cores): 2 spp + FAST prefilter 2.8 s per
+    # frame, keeping 73% of the SIFT matches a 64-spp render repeats; 4 spp + ACCURATE ~7.5 s, 86%.
+    samples: int = 2
     adaptive_threshold: float = 0.05
-    denoise: bool = True
+    denoise: bool = True  # OpenImageDenoise with albedo and normal guides
+    denoise_prefilter: str = "FAST"  # "FAST" or "ACCURATE" (prefilters the guides too: about +4 s per frame)
     max_depth_m: float = 10.0  # farther surfaces are written as invalid (0)
     seed: int = 0  # Cycles' sampling seed (same seed, same noise: renders are reproducible)
 
@@ -309,6 +312,7 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(c.coverage_samples >= 100 and c.coverage_range_m > 0, "scan.coverage_samples", "need >= 100 samples")
     need(r.width > 0 and r.height > 0 and r.focal_px > 0, "render.width", "image size and focal length must be positive")
     need(r.samples >= 1, "render.samples", "must be >= 1")
+    need(r.denoise_prefilter in ("FAST", "ACCURATE"), "render.denoise_prefilter", "must be FAST or ACCURATE")
     n = recipe.sensor
     need(0 <= n.min_range_m < n.max_range_m, "sensor.min_range_m", "need 0 <= min_range_m < max_range_m")
     need(0 <= n.dropout < 1 and 0 < n.grazing_deg <= 90, "sensor.dropout", "dropout in [0, 1), grazing in (0, 90]")

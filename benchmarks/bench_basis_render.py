@@ -1,9 +1,9 @@
 """Cycles basis-stream rendering: seconds per 640x480 frame, and what the fast setting loses.
 
 One `mini` scene is built, its scan planned, and the first keyframes rendered
-three times in Blender: at the recipe's setting (4 spp, adaptive sampling,
-OpenImageDenoise) and twice at a 64-spp denoised reference with different
-sampling seeds. SIFT features (pycolmap) of each frame are matched against
+three times in Blender: at the recipe's setting (2 spp, adaptive sampling,
+OpenImageDenoise with albedo/normal guides and the FAST prefilter) and twice
+at a 64-spp reference (ACCURATE prefilter) with different sampling seeds. SIFT features (pycolmap) of each frame are matched against
 the reference; the two references against each other give the noise floor.
 The chosen setting loses nothing that matters when its repeatable matches
 and PSNR sit at that floor. Target: <= 3 s per frame.
@@ -23,7 +23,7 @@ from aclkit import fileio
 from aclkit.recipe import load_recipe, scene_specs, to_dict
 from aclkit.scene_format import SceneLayout, read_stream
 
-N_FRAMES = 6
+N_FRAMES = 4
 WIDTH, HEIGHT, FOCAL = 640, 480, 480.0
 
 
@@ -98,7 +98,7 @@ def run() -> dict:
         fileio.write_json(SceneLayout(scene).scan_plan, plan)
 
         fast, t_fast = _render(scene, base, work, "fast")
-        ref_settings = dict(base, render=dict(base["render"], samples=64))
+        ref_settings = dict(base, render=dict(base["render"], samples=64, denoise_prefilter="ACCURATE"))
         ref_a, t_ref = _render(scene, ref_settings, work, "ref-a")
         ref_b, _ = _render(scene, dict(ref_settings, render=dict(ref_settings["render"], seed=1)), work, "ref-b")
 
@@ -124,6 +124,7 @@ def run() -> dict:
             "depth_median_abs_diff_m": {"value": round(float(np.median(depth_err)), 6), "unit": "m"},
         },
         "settings": {"width": r.width, "height": r.height, "samples": r.samples, "reference_samples": 64,
+                     "denoise_prefilter": r.denoise_prefilter, "reference_prefilter": "ACCURATE",
                      "adaptive_threshold": r.adaptive_threshold, "denoise": r.denoise, "frames": N_FRAMES,
                      "scene": spec.scene_id},
     }

@@ -58,6 +58,8 @@ def configure_cycles(bpy, scene, params: RenderParams) -> None:
     scene.cycles.use_denoising = params.denoise
     if params.denoise:
         scene.cycles.denoiser = "OPENIMAGEDENOISE"
+        scene.cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+        scene.cycles.denoising_prefilter = params.denoise_prefilter
     scene.render.use_persistent_data = True  # keep the BVH and shaders between frames
     scene.render.resolution_x = params.width
     scene.render.resolution_y = params.height

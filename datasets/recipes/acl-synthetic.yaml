@@ -27,4 +27,4 @@ render:
   width: 640
   height: 480
   focal_px: 480.0
-  samples: 4
+  samples: 2

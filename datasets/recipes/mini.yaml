@@ -26,4 +26,4 @@ render:
   width: 320
   height: 240
   focal_px: 240.0
-  samples: 4
+  samples: 2
