@@ -28,7 +28,7 @@ help:
 	@echo "make test                                       run the test suite (installs on first use)"
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
-	@echo "make forest                                     retrain the shipped forest (policy/artifacts)"
+	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
 
 install: $(STAMP)
@@ -60,6 +60,7 @@ relocalise: install
 	$(VENV)/bin/aclkit relocalise --map $(MAP) --query $(QUERY) --out $(OUT) $(if $(FOCAL),--focal $(FOCAL))
 
 forest: install
+	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train
 	$(PY) -m policy.forest
 
 clean-venv:

@@ -8,7 +8,8 @@ Dataset folder::
     <out>/manifest.json   written when every scene is complete
 
 Each scene goes through stages (``SCENE_STAGES``): the procedural scene
-(``pipeline.build_scene``), the scan plan and the Cycles basis stream. Blender
+(``pipeline.build_scene``), the scan plan, the Cycles basis stream and the
+scene model fused from it. Blender
 stages run in their own subprocess (bpy leaks memory across scenes and may
 crash at exit); success is judged by the files written, never by the exit
 code alone. The work happens in a hidden ``.<id>.partial`` folder; a scene
@@ -114,10 +115,21 @@ def stage_render(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
     return None
 
 
+def stage_model(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
+    """Fuse the scene model (TSDF mesh + point cloud) from the dense basis stream, as a user would have it."""
+    from policy.scene_model import build_scene_model_from_folder
+
+    layout = SceneLayout(work)
+    plan = fileio.read_json(layout.scan_plan)
+    info = build_scene_model_from_folder(layout.stream(plan["stream"]), layout.scene_model)
+    return None if info["triangles"] > 0 else "the fused scene model has no triangles"
+
+
 SCENE_STAGES: dict[str, Callable[[SceneSpec, Path, Path], str | None]] = {
     "scene": stage_scene,
     "scan": stage_scan,
     "render": stage_render,
+    "model": stage_model,
 }
 
 
@@ -149,9 +161,15 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
     return SceneResult(spec.scene_id, spec.split, "complete")
 
 
-def build_dataset(recipe_name: str | Path, out: Path | str,
-                  stages: Sequence[str] = tuple(SCENE_STAGES)) -> list[SceneResult]:
-    """Build (or resume) the dataset of ``recipe_name`` in ``out`` through ``stages``."""
+def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str] = tuple(SCENE_STAGES),
+                  split: str | None = None) -> list[SceneResult]:
+    """Build (or resume) the dataset of ``recipe_name`` in ``out`` through ``stages``.
+
+    ``split`` ("train" or "test") builds only that split's scenes; the
+    dataset manifest is written once every scene of the recipe is complete.
+    """
+    if split not in (None, "train", "test"):
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
     out = Path(out)
     unknown = sorted(set(stages) - set(SCENE_STAGES))
     if unknown or not stages or stages[0] != "scene":
@@ -162,13 +180,13 @@ def build_dataset(recipe_name: str | Path, out: Path | str,
              recipe.splits.train, recipe.splits.test, out)
     require_stage(SCENE_BUILDER, "procedural scene generator", "issue #3")
     results = []
-    for spec in tqdm(specs, desc="scenes", unit="scene"):
+    for spec in tqdm([s for s in specs if split in (None, s.split)], desc="scenes", unit="scene"):
         layout = SceneLayout(out / "scenes" / spec.scene_id)
         if layout.root.is_dir() and not verify_manifest(layout.root):
             results.append(SceneResult(spec.scene_id, spec.split, "skipped"))
             continue
         results.append(build_scene(spec, out / "recipe.yaml", layout.root, stages))
-    if all(r.status != "failed" for r in results):
+    if all(not verify_manifest(out / "scenes" / s.scene_id) for s in specs):
         listed = [out / "recipe.yaml", out / "splits.yaml"]
         listed += [SceneLayout(out / "scenes" / s.scene_id).manifest for s in specs]
         write_manifest(out, {"recipe": recipe.name, "scenes": [s.scene_id for s in specs],

@@ -20,7 +20,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
     try:
-        results = build_dataset(args.recipe, out, stages=tuple(args.stages.split(",")))
+        results = build_dataset(args.recipe, out, stages=tuple(args.stages.split(",")), split=args.split)
     except StageMissing as e:
         log.error("%s", e)
         return 3
@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="dataset folder (default: data/<recipe>)")
     s.add_argument("--stages", default=",".join(SCENE_STAGES),
                    help=f"comma-separated scene stages to run, in order (default: {','.join(SCENE_STAGES)})")
+    s.add_argument("--split", choices=["train", "test"], default=None, help="build only this split's scenes")
     s.set_defaults(func=cmd_dataset)
 
     s = sub.add_parser("recipes", help="list the embedded recipes")

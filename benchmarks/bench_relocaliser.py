@@ -3,9 +3,9 @@
 Split: alternate 50-frame blocks. Map = even blocks (frames 0-49, 100-149,
 ..., 900-949: 500 frames); query = odd blocks (50-99, 150-199, ...; 350
 frames, as 250-299, 550-599 and 850-899 are withheld from the shared copy).
-The shipped split functions were trained on frames 0-49, 100-149 and 200-249
-of the same sequence, so this is NOT a novel-scene test of the forest: only
-the leaves are adapted here, but the splits have seen this kitchen.
+The shipped split functions were trained on the synthetic acl-synthetic train
+split only, so the real kitchen is a novel scene for the forest: only the
+leaves are adapted to it, as in the paper.
 
 Measured:
 * accuracy at 5 cm / 5 deg (no estimate = failure) and median errors, after
@@ -179,8 +179,8 @@ def run() -> dict:
             "data": "7-Scenes redkitchen (shared copy), 640x480, fx = fy = 585",
             "split": "alternate 50-frame blocks: map = even blocks (500 frames), query = odd blocks (350)",
             "forest": DEFAULT_FOREST.name,
-            "forest_training_frames": forest.provenance.get("frames"),
-            "novel_scene": False,
+            "forest_training_data": {k: forest.provenance.get(k) for k in ("data", "scenes", "frames")},
+            "novel_scene": True,
             "forest_leaves": forest.n_leaves,
             "relocaliser": "defaults (RelocaliserConfig()): stride-4 keypoints, 1024-slot reservoirs, "
                            "1024 hypotheses, batches of 512, cull to 64, LM refinement",
@@ -191,7 +191,7 @@ def run() -> dict:
             "adapted_model_map500": stats,
             "scene_model": {"voxel_size_m": 0.015, "frames_fused": len(info["frames"]),
                             "triangles": info["triangles"], "render_poses": len(depth_stats)},
-            "synthetic": "skipped: no mini / acl-synthetic scenes exist yet",
+            "synthetic": "see relocaliser_synthetic.json",
             "seed": SEED,
             "load_average_1min": {"start": load_start, "end": load_end},
             "cpu_count": os.cpu_count(),

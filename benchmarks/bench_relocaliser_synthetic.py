@@ -105,5 +105,5 @@ def run() -> dict:
                      "basis_frames": len(plan["keyframes"]), "queries_per_kind": N_QUERIES,
                      "near": "keyframe + N(0, 10 cm) in x, y and N(0, 10 deg) yaw, level camera at 1 m",
                      "random": "uniform free cell, uniform yaw, camera at 1 m", "seed": SEED,
-                     "forest": "shipped 7-Scenes forest (not retrained on acl-synthetic)"},
+                     "forest": "the shipped forest (split functions trained on the acl-synthetic train split)"},
     }

@@ -38,7 +38,7 @@ log = logging.getLogger("aclkit.policy.forest")
 FOREST_FORMAT = "aclkit-forest"
 FOREST_FORMAT_VERSION = 1
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
-DEFAULT_FOREST = ARTIFACT_DIR / "forest-7scenes-redkitchen-t5-d15.npz"
+DEFAULT_FOREST = ARTIFACT_DIR / "forest-acl-synthetic-train-t5-d15.npz"
 
 
 @dataclass(frozen=True)
@@ -405,33 +405,33 @@ def train_forest(sequences: Sequence[tuple[Intrinsics, Sequence[Frame]]], config
 
 # ------------------------------------------------------- the shipped artifact
 
-# The shared real frames lie beside the clone (as tests/conftest.py expects).
+# The shared real frames lie beside the clone (as tests/conftest.py expects); the
+# benchmarks evaluate on them, and they are a novel scene for the shipped forest.
 REDKITCHEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
-# The shipped split functions see only the first three 50-frame mapping blocks
-# of the alternate-block split (frames 0-49, 100-149, 200-249): no query frame
-# of that split is used for training.
-DEFAULT_TRAINING_FRAMES = [f"frame-{i:06d}" for r in (range(0, 50), range(100, 150), range(200, 250)) for i in r]
+DEFAULT_DATASET = Path(__file__).resolve().parents[1] / "data" / "acl-synthetic"
+DEFAULT_STREAM = "seq-50cm-60deg"
 DEFAULT_SEED = 20170721
 
 
-def build_default_forest(out: Path | str = DEFAULT_FOREST, data: Path | str = REDKITCHEN,
+def build_default_forest(out: Path | str = DEFAULT_FOREST, dataset: Path | str = DEFAULT_DATASET,
                          config: ForestTrainingConfig | None = None, seed: int = DEFAULT_SEED) -> Path:
-    """Rebuild the shipped forest artifact from the shared 7-Scenes redkitchen frames.
+    """Rebuild the shipped forest from the basis streams of an acl-synthetic dataset's train split.
 
-    Until acl-synthetic renders exist the split functions are trained on real
-    redkitchen frames; retrain with ``train_forest`` on other posed folders
-    for a true novel-scene setting.
+    Every train scene that is complete is used (``make dataset
+    RECIPE=acl-synthetic`` builds them); FormatError when there is none.
     """
-    from aclkit.exchange import read_7scenes_frame, read_7scenes_intrinsics
+    from aclkit.scene_format import SceneLayout, is_complete, read_stream
 
-    data = Path(data)
-    frames = [read_7scenes_frame(data, n)[0] for n in DEFAULT_TRAINING_FRAMES]
-    h, w = frames[0].depth.shape
-    intr = read_7scenes_intrinsics(data, w, h)
+    dataset = Path(dataset)
+    splits = fileio.read_yaml(dataset / "splits.yaml")
+    scenes = [sid for sid in splits.get("train", []) if is_complete(dataset / "scenes" / sid)]
+    if not scenes:
+        raise FormatError(dataset, "no complete train scene: build them with `make dataset RECIPE=acl-synthetic`")
+    sequences = [read_stream(SceneLayout(dataset / "scenes" / sid).stream(DEFAULT_STREAM)) for sid in scenes]
     config = config or ForestTrainingConfig()
-    forest = train_forest([(intr, frames)], config, np.random.default_rng(seed), provenance={
-        "data": "7-Scenes redkitchen (shared copy)", "frames": "frame-000000..049, 100..149, 200..249",
-        "seed": seed})
+    forest = train_forest(sequences, config, np.random.default_rng(seed), provenance={
+        "data": f"acl-synthetic train split, basis streams {DEFAULT_STREAM}", "scenes": scenes,
+        "frames": int(sum(len(frames) for _, frames in sequences)), "seed": seed})
     forest.save(out)
     return Path(out)
 

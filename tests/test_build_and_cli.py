@@ -153,3 +153,14 @@ def test_cli_import_export_verify(seven_scenes, tmp_path, capsys):
     assert len(list((tmp_path / "ace" / "train" / "rgb").iterdir())) == 2
     assert cli.main(["verify", str(stream)]) == 1  # no manifest: incomplete
     assert "no manifest" in capsys.readouterr().out
+
+
+def test_building_one_split(tmp_path, fake_builder):
+    out = tmp_path / "data"
+    results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="train")
+    assert [r.scene_id for r in results] == ["tiny-train-00", "tiny-train-01"]
+    assert not (out / "manifest.json").exists()  # the test split is still missing
+    build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="test")
+    assert build.verify_dataset(out) == []
+    with pytest.raises(ValueError, match="split"):
+        build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="val")

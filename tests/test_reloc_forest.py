@@ -83,4 +83,4 @@ def test_shipped_forest_loads():
     assert DEFAULT_FOREST.stat().st_size < 5_000_000
     assert forest.n_trees == 5 and forest.config.max_depth == 15
     assert forest.features.count == 256
-    assert "frames" in forest.provenance
+    assert forest.provenance["scenes"] and all(s.startswith("acl-synthetic-train-") for s in forest.provenance["scenes"])
