@@ -44,6 +44,9 @@ class SceneLayout:
 
     root: Path
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))  # accept str paths too
+
     @property
     def metadata(self) -> Path:
         return self.root / "scene.yaml"

@@ -196,3 +196,9 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_layout_accepts_string_paths(tmp_path):
+    layout = SceneLayout(str(tmp_path))
+    assert layout.stream("seq-50cm-60deg") == tmp_path / "basis" / "seq-50cm-60deg"
+    assert layout.mesh == tmp_path / "mesh" / "scene.ply"
