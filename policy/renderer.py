@@ -39,6 +39,8 @@ def _camera_rays(intr: Intrinsics, supersample: int) -> tuple[np.ndarray, np.nda
     Sub-pixel samples sit on a regular S x S grid inside each pixel; with
     S = 1 the single ray goes through the pixel centre.
     """
+    if supersample < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample}")
     offsets = (np.arange(supersample) + 0.5) / supersample
     rays = []
     for oy in offsets:
@@ -50,6 +52,26 @@ def _camera_rays(intr: Intrinsics, supersample: int) -> tuple[np.ndarray, np.nda
             rays.append(d / np.linalg.norm(d, axis=1, keepdims=True))
     rays = np.stack(rays)
     return rays, rays[..., 2]
+
+
+def _centre_sample(supersample: int) -> int:
+    """Index of the sub-pixel sample nearest the pixel centre (exactly on it for odd S)."""
+    return (supersample // 2) * supersample + supersample // 2
+
+
+def _assemble(color: np.ndarray, hit_t: np.ndarray, z_of_unit_ray: np.ndarray, intr: Intrinsics,
+              supersample: int, max_depth: float) -> RenderedFrame:
+    """Per-sample colours (S*S*H*W, 3) in 0-255 and hit distances (S*S*H*W,), 0 = no hit -> a frame.
+
+    Colour is averaged over the pixel's samples; depth is the centre sample's
+    ray distance times its z component (planar depth).
+    """
+    s2, h, w = supersample ** 2, intr.height, intr.width
+    col = color.reshape(s2, h, w, 3).mean(axis=0)
+    c = _centre_sample(supersample)
+    depth = hit_t.reshape(s2, h, w)[c] * z_of_unit_ray.reshape(s2, h, w)[c]
+    depth[depth > max_depth] = 0.0
+    return RenderedFrame(np.clip(np.rint(col), 0, 255).astype(np.uint8), depth.astype(np.float32))
 
 
 class MitsubaRenderer:
@@ -64,8 +86,7 @@ class MitsubaRenderer:
                  max_depth: float = math.inf, variant: str | None = None):
         from aclkit.runtime import import_mitsuba
 
-        if supersample < 1:
-            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        rays, z = _camera_rays(intr, supersample)  # validates supersample
         self.mi = mi = import_mitsuba(variant)
         import drjit as dr
 
@@ -82,13 +103,9 @@ class MitsubaRenderer:
                                        "mesh": {"type": "ply", "filename": str(mesh_path), "face_normals": True}})
         finally:
             mi.set_log_level(level)
-        rays, z = _camera_rays(intr, supersample)
-        self._n = rays.shape[0] * rays.shape[1]
         flat = rays.reshape(-1, 3).astype(np.float32)
         self._dirs_cam = mi.Vector3f(flat[:, 0], flat[:, 1], flat[:, 2])
-        self._z_of_unit_ray = z.reshape(rays.shape[0], intr.height, intr.width).astype(np.float32)
-        centre = (supersample // 2) * supersample + supersample // 2
-        self._centre_sample = centre
+        self._z_of_unit_ray = z.astype(np.float32)
 
     def render(self, world_from_cam: np.ndarray) -> RenderedFrame:
         mi, dr = self.mi, self.dr
@@ -107,13 +124,9 @@ class MitsubaRenderer:
         color = dr.select(valid, si.shape.eval_attribute_3("vertex_color", si, valid), 0.0)
         hit_t = dr.select(valid, si.t, 0.0)
         dr.eval(color, hit_t)
-        s2 = self.supersample ** 2
-        h, w = self.intr.height, self.intr.width
-        col = np.asarray(color).T.reshape(s2, h, w, 3).mean(axis=0)  # Dr.Jit gives (3, N)
-        depth = np.asarray(hit_t).reshape(s2, h, w)[self._centre_sample] * self._z_of_unit_ray[self._centre_sample]
-        depth[depth > self.max_depth] = 0.0
-        # The PLY loader keeps uchar colours as 0-255 values (it warns about it).
-        return RenderedFrame(np.clip(np.rint(col), 0, 255).astype(np.uint8), depth.astype(np.float32))
+        # Dr.Jit gives colours as (3, N); the PLY loader keeps uchar colours as 0-255 values.
+        return _assemble(np.asarray(color).T, np.asarray(hit_t), self._z_of_unit_ray, self.intr,
+                         self.supersample, self.max_depth)
 
 
 class Open3DRenderer:
@@ -136,18 +149,15 @@ class Open3DRenderer:
                supersample: int, max_depth: float) -> None:
         import open3d as o3d
 
-        if supersample < 1:
-            raise ValueError(f"supersample must be >= 1, got {supersample}")
+        rays, z = _camera_rays(intr, supersample)  # validates supersample
         self.o3d = o3d
         self._tris = triangles
         self._colors = colors.astype(np.float32)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
         self.intr, self.supersample, self.max_depth = intr, supersample, max_depth
-        rays, z = _camera_rays(intr, supersample)
         self._dirs_cam = rays.reshape(-1, 3).astype(np.float32)
         self._z = z.astype(np.float32)
-        self._centre_sample = (supersample // 2) * supersample + supersample // 2
 
     def render(self, world_from_cam: np.ndarray) -> RenderedFrame:
         pose = check_rigid(world_from_cam, "world_from_cam")
@@ -163,10 +173,4 @@ class Open3DRenderer:
         w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)[..., None]
         col = (self._colors[tri] * w).sum(axis=1)
         col[~valid] = 0.0
-        s2 = self.supersample ** 2
-        h, w_ = self.intr.height, self.intr.width
-        color = col.reshape(s2, h, w_, 3).mean(axis=0)
-        t = np.where(valid, t_hit, 0.0).reshape(s2, h, w_)[self._centre_sample]
-        depth = t * self._z.reshape(s2, h, w_)[self._centre_sample]
-        depth[depth > self.max_depth] = 0.0
-        return RenderedFrame(np.clip(np.rint(color), 0, 255).astype(np.uint8), depth.astype(np.float32))
+        return _assemble(col, np.where(valid, t_hit, 0.0), self._z, self.intr, self.supersample, self.max_depth)
