@@ -49,17 +49,17 @@ def parse_up(text: str) -> np.ndarray:
 
 def rotation_to_z(up: np.ndarray) -> np.ndarray:
     """The smallest rotation (3, 3) taking unit vector ``up`` to +z."""
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(up @ z)
-    if c > 1 - 1e-12:
-        return np.eye(3)
-    if c < -1 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])  # half turn about x
-    axis = np.cross(up, z)
-    s = np.linalg.norm(axis)
-    k = axis / s
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+    up = np.asarray(up, dtype=np.float64)
+    if up[2] < -0.5:
+        # Nearly down: first a half turn about x, so the formula below stays well conditioned.
+        half = np.diag([1.0, -1.0, -1.0])
+        return rotation_to_z(half @ up) @ half
+    # Rodrigues with the unnormalised axis v = up x z (|v| = sin, c = cos): exact down to c = 1,
+    # where normalising the axis loses precision.
+    v = np.cross(up, [0.0, 0.0, 1.0])
+    c = float(up[2])
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
 def read_mesh(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
