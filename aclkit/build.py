@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from aclkit import fileio, recipe as recipes
 from aclkit.recipe import Recipe, SceneSpec
-from aclkit.scene_format import SceneLayout, verify_manifest, write_manifest
+from aclkit.scene_format import SceneLayout, invalidate, verify_manifest, write_manifest
 
 log = logging.getLogger("aclkit")
 
@@ -49,7 +49,7 @@ class StageMissing(RuntimeError):
 class SceneResult:
     scene_id: str
     split: str
-    status: str  # "complete", "skipped" (already complete) or "failed"
+    status: str  # "complete", "upgraded" (new stages added), "skipped" (already complete) or "failed"
     detail: str = ""
 
 
@@ -125,40 +125,75 @@ def stage_model(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
     return None if info["triangles"] > 0 else "the fused scene model has no triangles"
 
 
-SCENE_STAGES: dict[str, Callable[[SceneSpec, Path, Path], str | None]] = {
+# A stage is a function or a "module:function" path, imported only when the
+# stage runs (later stages live in policy/ and pull in heavier imports).
+StageFn = Callable[[SceneSpec, Path, Path], "str | None"]
+SCENE_STAGES: dict[str, StageFn | str] = {
     "scene": stage_scene,
     "scan": stage_scan,
     "render": stage_render,
     "model": stage_model,
+    "relocaliser": "policy.relocalise_tool:stage_relocaliser",
 }
+
+
+def stage_function(stage: str) -> StageFn:
+    fn = SCENE_STAGES[stage]
+    if isinstance(fn, str):
+        module, _, name = fn.partition(":")
+        fn = getattr(importlib.import_module(module), name)
+    return fn
+
+
+def recorded_stages(scene_dir: Path) -> list[str]:
+    """Stages a complete scene was built with (from its manifest; older manifests predate the record)."""
+    manifest = fileio.read_json(scene_dir / "manifest.json")
+    if "stages" in manifest:
+        return list(manifest["stages"])
+    legacy = ["scene", "scan", "render"]
+    return legacy + (["model"] if (SceneLayout(scene_dir).scene_model / "model.json").is_file() else [])
 
 
 def _marker(work: Path, stage: str) -> Path:
     return work / f".stage-{stage}.done"
 
 
-def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Sequence[str]) -> SceneResult:
-    """Run the stages in the scene's partial folder; write the manifest and move it into place."""
-    if scene_dir.exists():
-        shutil.rmtree(scene_dir)  # a damaged or incomplete scene: rebuild
+def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Sequence[str],
+                done: Sequence[str] = ()) -> SceneResult:
+    """Run the stages in the scene's partial folder; write the manifest and move it into place.
+
+    ``done`` lists stages a complete ``scene_dir`` already has: the scene is
+    then upgraded (moved back to its partial folder with those stages marked
+    finished) instead of rebuilt.
+    """
     work = scene_dir.with_name(f".{scene_dir.name}.partial")
+    if done and scene_dir.is_dir():
+        if work.exists():
+            shutil.rmtree(work)
+        invalidate(scene_dir)
+        os.replace(scene_dir, work)
+        for stage in done:
+            _marker(work, stage).touch()
+    elif scene_dir.exists():
+        shutil.rmtree(scene_dir)  # a damaged or incomplete scene: rebuild
     if work.exists() and not _marker(work, stages[0]).exists():
         shutil.rmtree(work)  # the first stage never finished: start clean
-    for stage in stages:
+    finished = [s for s in SCENE_STAGES if s in set(stages) | set(done)]
+    for stage in finished:
         if _marker(work, stage).exists():
             continue
         log.info("%s: stage %s", spec.scene_id, stage)
-        problem = SCENE_STAGES[stage](spec, recipe_file, work)
+        problem = stage_function(stage)(spec, recipe_file, work)
         if problem:
             if stage == stages[0] and work.exists():
                 shutil.rmtree(work)
             return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
         _marker(work, stage).touch()
-    for stage in stages:
+    for stage in finished:
         _marker(work, stage).unlink()
-    write_manifest(work)
+    write_manifest(work, {"stages": finished})
     os.replace(work, scene_dir)
-    return SceneResult(spec.scene_id, spec.split, "complete")
+    return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
 
 
 def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str] = tuple(SCENE_STAGES),
@@ -182,10 +217,13 @@ def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str
     results = []
     for spec in tqdm([s for s in specs if split in (None, s.split)], desc="scenes", unit="scene"):
         layout = SceneLayout(out / "scenes" / spec.scene_id)
+        done: list[str] = []
         if layout.root.is_dir() and not verify_manifest(layout.root):
-            results.append(SceneResult(spec.scene_id, spec.split, "skipped"))
-            continue
-        results.append(build_scene(spec, out / "recipe.yaml", layout.root, stages))
+            done = recorded_stages(layout.root)
+            if set(stages) <= set(done):
+                results.append(SceneResult(spec.scene_id, spec.split, "skipped"))
+                continue
+        results.append(build_scene(spec, out / "recipe.yaml", layout.root, stages, done))
     if all(not verify_manifest(out / "scenes" / s.scene_id) for s in specs):
         listed = [out / "recipe.yaml", out / "splits.yaml"]
         listed += [SceneLayout(out / "scenes" / s.scene_id).manifest for s in specs]

@@ -88,6 +88,11 @@ class SceneLayout:
         return self.root / "model"
 
     @property
+    def relocaliser(self) -> Path:
+        """The forest relocaliser adapted to the dense basis stream (``policy.relocaliser`` .npz)."""
+        return self.root / "relocaliser" / "model.npz"
+
+    @property
     def uncertainty(self) -> Path:
         """Slot: camera- and world-driven uncertainty maps."""
         return self.root / "uncertainty"

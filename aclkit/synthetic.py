@@ -39,6 +39,27 @@ def checker_color(period: float = 0.25):
     return fn
 
 
+def noise_color(seed: int = 0, n_waves: int = 24, min_period: float = 0.15, max_period: float = 1.5):
+    """Vertex colours of smooth random colour noise: a sum of random 3D waves, nowhere repeating.
+
+    Unlike a checker, every patch differs from every other, so a relocaliser
+    can tell places apart by colour alone.
+    """
+    rng = np.random.default_rng(seed)
+    dirs = rng.normal(size=(n_waves, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    freq = 2 * np.pi / rng.uniform(min_period, max_period, n_waves)
+    phase = rng.uniform(0, 2 * np.pi, n_waves)
+    weights = rng.normal(size=(n_waves, 3))
+
+    def fn(p: np.ndarray) -> np.ndarray:
+        waves = np.sin((p @ dirs.T) * freq + phase)  # (N, n_waves)
+        c = waves @ weights / np.sqrt(n_waves / 2)  # about unit variance per channel
+        return np.clip(128 + 70 * c, 0, 255).astype(np.uint8)
+
+    return fn
+
+
 def box_room(size: tuple[float, float, float] = (4.0, 3.0, 2.5), spacing: float = 0.05,
              color_fn=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """An inward-facing closed box room [0, sx] x [0, sy] x [0, sz] (z up), densely tessellated.

@@ -140,6 +140,29 @@ def relocalise(map_dir: Path | str, query_dir: Path | str, out_dir: Path | str, 
     return summary
 
 
+def stage_relocaliser(spec: Any, recipe_file: Path, work: Path) -> str | None:
+    """Dataset stage: adapt the shipped forest to the scene's dense basis stream and save the model.
+
+    The adaptation seed derives from the scene's seed, so a rebuild gives the
+    same model. Writes ``relocaliser/model.npz`` and ``relocaliser/info.json``.
+    """
+    from aclkit.scene_format import SceneLayout, read_stream
+
+    layout = SceneLayout(work)
+    plan = fileio.read_json(layout.scan_plan)
+    intr, frames = read_stream(layout.stream(plan["stream"]))
+    reloc = Relocaliser(Forest.load(DEFAULT_FOREST))
+    t0 = time.perf_counter()
+    used = reloc.adapt(frames, intr, np.random.default_rng([spec.seed, 5]))
+    if used == 0:
+        return f"{layout.stream(plan['stream'])}: no frame has a finite pose and valid depth"
+    reloc.save(layout.relocaliser)
+    fileio.write_json(layout.relocaliser.with_name("info.json"),
+                      {"forest": DEFAULT_FOREST.name, "stream": plan["stream"], "seconds": time.perf_counter() - t0,
+                       **reloc.stats()})
+    return None
+
+
 def cmd_relocalise(args: argparse.Namespace) -> int:
     """Adapt the forest to MAP, localise every QUERY frame, write poses and a summary to OUT."""
     try:

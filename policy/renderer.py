@@ -174,3 +174,11 @@ class Open3DRenderer:
         col = (self._colors[tri] * w).sum(axis=1)
         col[~valid] = 0.0
         return _assemble(col, np.where(valid, t_hit, 0.0), self._z, self.intr, self.supersample, self.max_depth)
+
+
+def scene_renderer(scene_dir: Path | str, intr: Intrinsics, supersample: int = 1, max_depth: float = math.inf,
+                   variant: str | None = None) -> MitsubaRenderer:
+    """The fast renderer of a dataset scene folder at ``intr``: the one place that picks the scene's mesh file."""
+    from aclkit.scene_format import SceneLayout
+
+    return MitsubaRenderer(SceneLayout(scene_dir).mesh, intr, supersample, max_depth, variant)
