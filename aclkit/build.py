@@ -53,14 +53,33 @@ class SceneResult:
     detail: str = ""
 
 
+def recipe_clashes(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Keys set in both resolved recipes with different values.
+
+    Keys only one side has are not clashes: a newer toolkit adds settings
+    (with defaults) for new stages, and a dataset built before keeps its
+    scenes; the rewritten recipe.yaml then records the new settings.
+    """
+    out = []
+    for key in sorted(set(old) & set(new)):
+        a, b = old[key], new[key]
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += recipe_clashes(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}")
+    return out
+
+
 def write_dataset_skeleton(recipe: Recipe, out: Path) -> list[SceneSpec]:
     """Write recipe.yaml and splits.yaml; refuse to mix two recipes in one folder."""
     specs = recipes.scene_specs(recipe)
     resolved = recipes.to_dict(recipe)
     existing = out / "recipe.yaml"
-    if existing.is_file() and fileio.read_yaml(existing) != resolved:
-        raise fileio.FormatError(existing, "this folder holds a dataset of a different recipe; "
-                                 "choose another OUT or delete the folder")
+    if existing.is_file():
+        clashes = recipe_clashes(fileio.read_yaml(existing), resolved)
+        if clashes:
+            raise fileio.FormatError(existing, f"this folder holds a dataset of a different recipe (differs at "
+                                     f"{', '.join(clashes[:5])}); choose another OUT or delete the folder")
     fileio.write_yaml(existing, resolved)
     splits = {"train": [s.scene_id for s in specs if s.split == "train"],
               "test": [s.scene_id for s in specs if s.split == "test"]}
@@ -125,6 +144,16 @@ def stage_model(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
     return None if info["triangles"] > 0 else "the fused scene model has no triangles"
 
 
+def stage_qa(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
+    """Validate the dense basis stream's poses (pycolmap + depth consistency); a failed QA fails the scene."""
+    from aclkit.qa import run_qa
+
+    layout = SceneLayout(work)
+    plan = fileio.read_json(layout.scan_plan)
+    report = run_qa(layout.stream(plan["stream"]), layout.qa, recipes.load_recipe(recipe_file).qa)
+    return None if report.passed else "QA failed: " + "; ".join(report.reasons)
+
+
 # A stage is a function or a "module:function" path, imported only when the
 # stage runs (later stages live in policy/ and pull in heavier imports).
 StageFn = Callable[[SceneSpec, Path, Path], "str | None"]
@@ -133,6 +162,7 @@ SCENE_STAGES: dict[str, StageFn | str] = {
     "scan": stage_scan,
     "render": stage_render,
     "model": stage_model,
+    "qa": stage_qa,
     "relocaliser": "policy.relocalise_tool:stage_relocaliser",
 }
 

@@ -24,6 +24,17 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
 4. (c) Trackability: verified inlier matches between consecutive frames;
    pairs below ``min_pair_inliers`` (textureless or non-overlapping
    stretches) are flagged and fail the stream.
+5. (d) Depth consistency (``aclkit.depth_consistency``, no texture needed):
+   every overlapping pair's depths must agree under the given poses (no
+   seeing through surfaces); a frame that disagrees with its neighbours is
+   named. Consecutive keyframes that re-observe little of each other are
+   flagged.
+
+SfM needs matchable texture. When fewer than ``sfm_min_frames_fraction`` of
+the frames have ``sfm_min_matched_keypoints`` verified-matched keypoints (our
+synthetic keyframe streams of plain walls and periodic patterns, 60 degrees
+apart), the SfM verdicts (a)-(c) become warnings and (d) decides: it catches
+the same convention errors (flipped axes, swapped rotations, wrong scale).
 
 Outputs in ``out_dir`` (``SceneLayout(root).qa`` for a scene): ``report.json``
 (every number, the thresholds, pass/fail with reasons, warnings) and
@@ -55,7 +66,7 @@ from typing import Optional
 import numpy as np
 import pycolmap
 
-from aclkit import fileio
+from aclkit import depth_consistency, fileio
 from aclkit.conventions import Intrinsics, invert_pose, rotation_error_deg
 from aclkit.fileio import FormatError
 from aclkit.recipe import QAParams, from_dict, validate_qa
@@ -65,7 +76,7 @@ log = logging.getLogger("aclkit.qa")
 
 REPORT = "report.json"
 SUMMARY = "summary.md"
-QA_VERSION = 1  # bump when a metric's definition changes: old reports are then recomputed
+QA_VERSION = 2  # bump when a metric's definition changes: old reports are then recomputed
 MIN_FRAMES = 3  # a similarity transform needs three centres; fewer frames cannot be checked
 MIN_DEPTH_SAMPLES = 100  # fewer triangulated observations with valid depth give no scale verdict
 
@@ -149,6 +160,21 @@ class TrackQA:
 
 
 @dataclass
+class DepthQA:
+    """(d) Depth consistency of overlapping frames under the given poses."""
+
+    pairs_checked: int
+    violation_median: Optional[float]  # None when no pair overlaps
+    violation_p90: Optional[float]
+    agreement_median: Optional[float]
+    overlap_median: Optional[float]
+    bad_frames: list[str]  # frames that agree with no overlapping frame
+    unchecked_frames: list[str]  # frames that overlap no other frame
+    consecutive_overlap: list[float]  # per consecutive pair
+    low_overlap_pairs: list[PairQA]  # consecutive pairs below min_consecutive_overlap (inliers field: 0)
+
+
+@dataclass
 class QAReport:
     """What ``report.json`` holds. ``passed`` is False exactly when ``reasons`` is not empty."""
 
@@ -162,6 +188,8 @@ class QAReport:
     triangulation: TriangulationQA
     mapping: MappingQA
     trackability: TrackQA
+    depth: DepthQA
+    sfm_applicable: bool  # enough matchable texture for the SfM verdicts to count
     pairs: list[PairQA]
     frames: list[FrameQA]
     qa_version: int = QA_VERSION
@@ -418,6 +446,40 @@ def _fmt_frames(names: list[str], limit: int = 5) -> str:
 
 def judge(report: QAReport) -> list[str]:
     """Reasons the stream fails the thresholds in ``report.thresholds``; empty when it passes."""
+    reasons = judge_depth(report)
+    if report.sfm_applicable:
+        reasons += judge_sfm(report)
+    return reasons
+
+
+def judge_depth(report: QAReport) -> list[str]:
+    q, d = report.thresholds, report.depth
+    reasons = []
+    if d.pairs_checked == 0:
+        reasons.append("no two frames overlap in depth: the poses cannot be checked")
+        return reasons
+    if d.agreement_median < q.min_depth_agreement_median:
+        reasons.append(f"under the given poses only a median {d.agreement_median:.3f} of co-visible points land on "
+                       f"the surface the other frame measured (< {q.min_depth_agreement_median}; wrong pose "
+                       f"convention or scale?)")
+    if d.violation_median > q.max_depth_violation_median:
+        reasons.append(f"under the given poses a median {d.violation_median:.3f} of co-visible points lie in front of "
+                       f"the surface the other frame measured (> {q.max_depth_violation_median}; wrong pose "
+                       f"convention or scale?)")
+    if d.bad_frames:
+        reasons.append(f"{len(d.bad_frames)} frame(s) whose depth agrees with no overlapping frame "
+                       f"(best agreement < {q.min_frame_depth_agreement}): {_fmt_frames(d.bad_frames)}")
+    return reasons
+
+
+def sfm_coverage(report: QAReport) -> float:
+    """Fraction of frames with enough verified-matched keypoints for SfM to check them."""
+    q = report.thresholds
+    return float(np.mean([f.matched_keypoints >= q.sfm_min_matched_keypoints for f in report.frames]))
+
+
+def judge_sfm(report: QAReport) -> list[str]:
+    """The pycolmap verdicts (a)-(c)."""
     q, t, m, k = report.thresholds, report.triangulation, report.mapping, report.trackability
     reasons = []
     if t.num_points3d == 0:
@@ -476,6 +538,20 @@ def advise(report: QAReport) -> list[str]:
     """Observations that do not fail the stream but are worth a look."""
     q, t = report.thresholds, report.triangulation
     notes = []
+    if not report.sfm_applicable:
+        notes.append(f"SfM cannot vouch for this stream: only {sfm_coverage(report):.2f} of the frames have >= "
+                     f"{q.sfm_min_matched_keypoints} verified-matched keypoints (< {q.sfm_min_frames_fraction}; "
+                     f"textureless or periodic surfaces, little overlap); its verdicts are warnings here and the "
+                     f"depth check decides")
+        notes += [f"SfM: {r}" for r in judge_sfm(report)]
+    if report.depth.unchecked_frames:
+        notes.append(f"{len(report.depth.unchecked_frames)} frame(s) overlap no other frame in depth and were not "
+                     f"checked: {_fmt_frames(report.depth.unchecked_frames)}")
+    low_overlap = report.depth.low_overlap_pairs
+    if low_overlap:
+        notes.append(f"{len(low_overlap)} consecutive pair(s) re-observe < {q.min_consecutive_overlap} of each "
+                     f"other's depth (a tracker must bridge them): "
+                     f"{_fmt_frames([f'{p.a}->{p.b}' for p in low_overlap])}")
     low = [f.name for f in report.frames
            if f.triangulated_fraction < q.min_frame_triangulated_fraction and f.registered]
     if low:
@@ -508,6 +584,13 @@ def render_summary(report: QAReport) -> str:
         ("RPE translation (cm)", _num(m.rpe_translation_cm), f"<= {q.max_rpe_translation_cm}"),
         ("RPE rotation (deg)", _num(m.rpe_rotation_deg), f"<= {q.max_rpe_rotation_deg}"),
         ("consecutive-pair inliers, median", f"{k.median_pair_inliers:.0f}", f"each >= {q.min_pair_inliers}"),
+        ("SfM applicable (frames it can check)", f"{'yes' if report.sfm_applicable else 'no'} ({sfm_coverage(report):.2f})",
+         f">= {q.sfm_min_frames_fraction}"),
+        ("depth: overlapping pairs checked", f"{report.depth.pairs_checked}", ""),
+        ("depth: see-through fraction median / p90", f"{_num(report.depth.violation_median, '.3f')} / "
+         f"{_num(report.depth.violation_p90, '.3f')}", f"median <= {q.max_depth_violation_median}"),
+        ("depth: agreement median", _num(report.depth.agreement_median, ".3f"), f">= {q.min_depth_agreement_median}"),
+        ("depth: overlap median", _num(report.depth.overlap_median, ".3f"), ""),
     ]
     lines = [f"# QA: {report.stream}", "",
              f"**{'PASSED' if report.passed else 'FAILED'}** - {report.num_frames} frames, "
@@ -677,6 +760,8 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
         weak_pairs=[p for p in pairs if p.inliers < params.min_pair_inliers],
     )
 
+    depth_qa = check_depth(stream_dir, names, {n: given[img] for n, img in zip(names, image_names)}, intr, params)
+
     frames = [FrameQA(name=n, keypoints=keypoints[img], matched_keypoints=matched[img],
                       triangulated=triangulated.get(img, 0), triangulated_fraction=fractions[img],
                       registered=img in registered, position_error_cm=pos_err.get(img),
@@ -684,7 +769,8 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
               for n, img in zip(names, image_names)]
     report = QAReport(stream=stream_dir.name, num_frames=len(names), passed=False, reasons=[], warnings=[],
                       thresholds=params, intrinsics=asdict(intr), triangulation=tri_qa, mapping=map_qa,
-                      trackability=track_qa, pairs=pairs, frames=frames)
+                      trackability=track_qa, depth=depth_qa, sfm_applicable=False, pairs=pairs, frames=frames)
+    report.sfm_applicable = sfm_coverage(report) >= params.sfm_min_frames_fraction
     report.reasons = judge(report)
     report.warnings = advise(report)
     report.passed = not report.reasons
@@ -694,6 +780,37 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
     log.info("QA %s: %s in %.1f s%s", stream_dir, "passed" if report.passed else "FAILED",
              time.perf_counter() - t0, "" if report.passed else " - " + "; ".join(report.reasons))
     return read_report(report_path)
+
+
+def check_depth(stream_dir: Path, names: list[str], given: dict[str, np.ndarray], intr: Intrinsics,
+                params: QAParams) -> DepthQA:
+    """(d): every overlapping pair's depths under the given poses."""
+    from aclkit.fileio import read_depth_exr, read_depth_png
+
+    depths = {}
+    for n in names:
+        p = frame_paths(stream_dir, n)
+        depths[n] = read_depth_exr(p["depth_exr"]) if p["depth_exr"].is_file() else read_depth_png(p["depth_png"])
+    kw = dict(stride=params.depth_stride, tolerance_m=params.depth_tolerance_m,
+              tolerance_rel=params.depth_tolerance_rel)
+    checked = depth_consistency.check_stream(names, given, depths, intr, max_pair_distance_m=params.depth_max_pair_distance_m,
+                                             min_projected=params.depth_min_projected, **kw)
+    per_frame: dict[str, list[float]] = {n: [] for n in names}
+    for pr in checked:
+        per_frame[pr.a].append(pr.agreement)
+        per_frame[pr.b].append(pr.agreement)
+    bad = [n for n in names if per_frame[n] and max(per_frame[n]) < params.min_frame_depth_agreement]
+    consecutive = depth_consistency.consecutive_overlap(names, given, depths, intr, **kw)
+    viol = np.array([pr.violation for pr in checked])
+    return DepthQA(
+        pairs_checked=len(checked),
+        violation_median=float(np.median(viol)) if len(viol) else None,
+        violation_p90=float(np.percentile(viol, 90)) if len(viol) else None,
+        agreement_median=float(np.median([pr.agreement for pr in checked])) if checked else None,
+        overlap_median=float(np.median([pr.overlap for pr in checked])) if checked else None,
+        bad_frames=bad, unchecked_frames=[n for n in names if not per_frame[n]], consecutive_overlap=[round(c, 4) for c in consecutive],
+        low_overlap_pairs=[PairQA(a, b, 0) for (a, b), c in zip(zip(names, names[1:]), consecutive)
+                           if c < params.min_consecutive_overlap])
 
 
 # ----------------------------------------------------------------- command line

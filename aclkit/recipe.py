@@ -145,6 +145,24 @@ class QAParams:
     max_rpe_translation_cm: float = 5.0  # mean over consecutive registered pairs
     max_rpe_rotation_deg: float = 5.0  # mean over consecutive registered pairs
     min_pair_inliers: int = 50  # verified matches between consecutive frames ("trackable")
+    # SfM can vouch for poses only where there is matchable texture. Plain walls and periodic patterns
+    # (what our scenes are made of) leave keyframes with almost no verified matches; then the SfM checks
+    # are reported as warnings and the texture-free depth check (aclkit.depth_consistency) decides.
+    sfm_min_matched_keypoints: int = 30  # a frame with fewer verified-matched keypoints cannot be checked by SfM
+    sfm_min_frames_fraction: float = 0.5  # SfM verdicts count when at least this fraction of frames can be checked
+    depth_stride: int = 4  # every 4th pixel of each frame is projected into the others
+    # Same surface when |projected - measured depth| <= max(tolerance_m, tolerance_rel * depth): loose enough
+    # for Kinect depth noise and KinectFusion pose error (7-Scenes: agreement 0.92, see-through 0.02).
+    depth_tolerance_m: float = 0.05
+    depth_tolerance_rel: float = 0.03
+    depth_max_pair_distance_m: float = 3.0  # pairs of frames with centres farther apart are not compared
+    depth_min_projected: int = 200  # pairs with fewer co-visible points do not overlap
+    # Medians over overlapping pairs. Right poses: see-through 0.000 (ours) / 0.020 (7-Scenes), same-surface
+    # >= 0.92; a Blender camera, mirrored world or feet-for-metres: see-through >= 0.33, same-surface <= 0.08.
+    max_depth_violation_median: float = 0.1
+    min_depth_agreement_median: float = 0.5
+    min_frame_depth_agreement: float = 0.5  # a frame must agree this well with at least one overlapping frame
+    min_consecutive_overlap: float = 0.05  # consecutive keyframes re-observing less of each other are flagged
 
 
 @dataclass
@@ -163,6 +181,56 @@ class SensorParams:
     dropout: float = 0.002  # fraction of random missing pixels
     drift_translation_per_m: float = 0.005  # std of centre drift added per metre travelled
     drift_rotation_deg_per_rad: float = 0.3  # std (deg) of rotation drift added per radian turned
+
+
+@dataclass
+class UncertaintyParams:
+    """Scene-uncertainty maps and test starts (``policy.uncertainty_maps``, the ``uncertainty`` stage).
+
+    Metres, centimetres, degrees, counts. The paper's values: N_cd = 12 headings,
+    lambda_cd = 5 cm / 5 deg, N_wd_r = 1000 frames, lambda_wd = 5 cm,
+    N_wd_p = 16384 points, 100 test starts at least 1 m from every position with
+    U_cd <= 0.5. Test starts are written for every scene (train scenes too: it costs milliseconds).
+    """
+
+    # U_cd is computed on a square lattice of traversable positions; the environment's cached mode snaps
+    # poses to it. 0.25 m: about one node per 20 cm forward step, and the stage fits 10 min per scene.
+    lattice_spacing_m: float = 0.25
+    n_cd: int = 12  # headings per lattice node, 360 / n_cd degrees apart (12: the agent's 30-degree turn)
+    lambda_cd_cm: float = 5.0  # a lattice frame is localised when hypothesis 0 is within both
+    lambda_cd_deg: float = 5.0
+    n_wd_r: int = 1000  # random traversable frames rendered for U_wd
+    lambda_wd_m: float = 0.05  # routing test radius and pixel-to-point association radius
+    n_wd_p: int = 16384  # points of the world-driven map
+    wd_pixel_step: int = 4  # every 4th pixel (rows and columns) of a U_wd frame is routed
+    wd_candidate_factor: int = 4  # the scene-model points are subsampled to this x n_wd_p before aggregation
+    test_starts: int = 100  # start poses per scene
+    test_start_min_distance_m: float = 1.0  # from every position with U_cd <= test_start_max_uncertainty
+    test_start_max_uncertainty: float = 0.5
+    workers: int = 0  # processes (0: one per available core)
+    cd_chunk_nodes: int = 8  # lattice nodes per work item (each is cached: an interrupted stage resumes)
+    wd_chunk_frames: int = 50  # U_wd frames per work item
+    seed_stream: int = 6  # the stage's random draws are seeded with (scene seed, seed_stream, part)
+
+
+def validate_uncertainty(u: UncertaintyParams, where: Path | str) -> UncertaintyParams:
+    """Range checks of the uncertainty-stage settings."""
+
+    def need(ok: bool, key: str, msg: str) -> None:
+        if not ok:
+            raise FormatError(where, f"key 'uncertainty.{key}': {msg}")
+
+    need(0.05 <= u.lattice_spacing_m <= 2.0, "lattice_spacing_m", "must lie in [0.05, 2] m")
+    for key in ("n_cd", "n_wd_r", "n_wd_p", "wd_pixel_step", "wd_candidate_factor", "test_starts",
+                "cd_chunk_nodes", "wd_chunk_frames"):
+        need(getattr(u, key) >= 1, key, "must be >= 1")
+    for key in ("lambda_cd_cm", "lambda_cd_deg", "lambda_wd_m"):
+        need(getattr(u, key) > 0, key, "must be > 0")
+    need(u.test_start_min_distance_m >= 0, "test_start_min_distance_m", "must be >= 0")
+    need(0.0 <= u.test_start_max_uncertainty <= 1.0, "test_start_max_uncertainty", "must lie in [0, 1]")
+    need(u.workers >= 0, "workers", "must be >= 0 (0: one per core)")
+    need(u.seed_stream >= 0, "seed_stream", "must be >= 0")
+    return u
 
 
 @dataclass
@@ -185,6 +253,7 @@ class Recipe:
     render: RenderParams = field(default_factory=RenderParams)
     sensor: SensorParams = field(default_factory=SensorParams)
     qa: QAParams = field(default_factory=QAParams)
+    uncertainty: UncertaintyParams = field(default_factory=UncertaintyParams)
 
 
 @dataclass(frozen=True)
@@ -319,6 +388,7 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(min(n.noise_a_m, n.noise_b_per_m, n.quantisation, n.drift_translation_per_m,
              n.drift_rotation_deg_per_rad) >= 0, "sensor.noise_a_m", "noise and drift must be non-negative")
     validate_qa(recipe.qa, where)
+    validate_uncertainty(recipe.uncertainty, where)
     return recipe
 
 
@@ -343,6 +413,15 @@ def validate_qa(q: QAParams, where: Path | str) -> QAParams:
     for key in ("max_rotation_error_deg", "max_rpe_rotation_deg"):
         need(0.0 < getattr(q, key) <= 180.0, key, "must lie in (0, 180] degrees")
     need(q.min_pair_inliers >= 0, "min_pair_inliers", "must be >= 0")
+    need(q.sfm_min_matched_keypoints >= 0, "sfm_min_matched_keypoints", "must be >= 0")
+    need(q.depth_stride >= 1, "depth_stride", "must be >= 1")
+    need(q.depth_min_projected >= 1, "depth_min_projected", "must be >= 1")
+    for key in ("depth_tolerance_m", "depth_tolerance_rel", "depth_max_pair_distance_m"):
+        need(getattr(q, key) > 0, key, "must be > 0")
+    for key in ("sfm_min_frames_fraction", "max_depth_violation_median", "min_depth_agreement_median",
+                "min_frame_depth_agreement",
+                "min_consecutive_overlap"):
+        need(0.0 <= getattr(q, key) <= 1.0, key, "must lie in [0, 1]")
     return q
 
 

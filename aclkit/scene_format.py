@@ -65,6 +65,11 @@ class SceneLayout:
         return self.root / "mesh" / "scene.xml"
 
     @property
+    def lit_mesh(self) -> Path:
+        """The mesh with lit, display-referred colours (``pipeline.vertex_lighting``); its .json beside it."""
+        return self.root / "mesh" / "scene_lit.ply"
+
+    @property
     def traversable_map(self) -> Path:
         """ROS map_server YAML; its image sits beside it."""
         return self.root / "maps" / "traversable.yaml"

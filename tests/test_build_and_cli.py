@@ -114,6 +114,33 @@ def test_a_failed_later_stage_resumes_without_redoing_earlier_ones(tmp_path, fak
     assert not any(p.name.startswith(".stage-") for p in scene.iterdir())  # markers do not ship
 
 
+def test_a_complete_scene_is_upgraded_with_a_new_stage_not_rebuilt(tmp_path, fake_builder, monkeypatch):
+    def scan(spec, recipe_file, work):
+        (work / "scan.txt").write_text("planned")
+
+    monkeypatch.setitem(build.SCENE_STAGES, "scan", scan)
+    out = tmp_path / "data"
+    build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
+    scene = out / "scenes" / "tiny-train-00"
+    assert fileio.read_json(scene / "manifest.json")["stages"] == ["scene"]
+    again = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
+    assert [r.status for r in again] == ["skipped"]
+    upgraded = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
+    assert [r.status for r in upgraded] == ["upgraded"]
+    assert fake_builder.read_text().split() == ["tiny-train-00"]  # the scene stage did not run again
+    assert is_complete(scene) and (scene / "scan.txt").is_file()
+    assert fileio.read_json(scene / "manifest.json")["stages"] == ["scene", "scan"]
+    # Asking for fewer stages later keeps what the scene has.
+    assert [r.status for r in build.build_dataset(recipe_file(tmp_path, train=1, test=0), out,
+                                                 stages=("scene",))] == ["skipped"]
+
+
+def test_new_recipe_settings_do_not_clash_but_changed_ones_do():
+    old = {"name": "t", "render": {"samples": 2}, "qa": {"seed": 0}}
+    assert build.recipe_clashes(old, {**old, "uncertainty": {"n_cd": 12}, "qa": {"seed": 0, "x": 1}}) == []
+    assert build.recipe_clashes(old, {**old, "render": {"samples": 4}}) == ["render.samples"]
+
+
 def test_stage_lists_are_checked(tmp_path):
     with pytest.raises(ValueError, match="must start with 'scene'"):
         build.build_dataset("mini", tmp_path, stages=("render",))

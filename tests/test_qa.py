@@ -183,7 +183,9 @@ def test_one_replaced_pose_fails_naming_that_frame(workspace):
     assert not next(f for f in r.frames if f.name == bad).sim3_inlier  # the robust fit ignored it
     # Its given pose triangulates nothing; SfM registered it, so that is a warning beside the failure.
     low = [f.name for f in r.frames if f.triangulated_fraction < QAParams().min_frame_triangulated_fraction]
-    assert low == [bad] and len(r.warnings) == 1 and bad in r.warnings[0]
+    assert low == [bad] and _any(r.warnings, "but SfM registers them") and bad in r.warnings[-1]
+    # The texture-free depth check names the same frame on its own.
+    assert r.depth.bad_frames == [bad] and _any(r.reasons, f"agrees with no overlapping frame")
     # Everything else about the stream is still fine.
     assert r.mapping.registered_fraction == 1.0 and r.trackability.weak_pairs == []
 
@@ -204,7 +206,9 @@ def test_poses_in_other_units_than_depth_fail_on_the_depth_ratio(workspace):
     # 7-Scenes' true ratio is about 1.13: colour is not registered to depth and its focal length is not 585 px.
     assert abs(true.triangulation.depth_ratio_median - 1.0) < 0.2 and true.triangulation.depth_samples > 1000
     assert r.triangulation.depth_ratio_median == pytest.approx(true.triangulation.depth_ratio_median / 0.3048, rel=0.05)
-    assert not r.passed and len(r.reasons) == 1 and "x the measured depth" in r.reasons[0], r.reasons
+    assert not r.passed and _any(r.reasons, "x the measured depth"), r.reasons
+    # Depth needs no texture to see the same error: the frames' surfaces no longer meet.
+    assert _any(r.reasons, "land on the surface") and true.depth.agreement_median > 0.85
 
 
 # --------------------------------------------------------------- trackability

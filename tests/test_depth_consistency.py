@@ -1,0 +1,83 @@
+"""The texture-free QA check: depths of overlapping frames agree under right poses, not under wrong ones."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from aclkit import qa
+from aclkit.conventions import BLENDER_FROM_OPENCV, PlanarPose, world_from_cam_planar
+from aclkit.depth_consistency import check_stream, consecutive_overlap
+from aclkit.fileio import write_pose
+from aclkit.recipe import QAParams
+from aclkit.scene_format import frame_paths, read_stream
+from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+
+# A plain room: no texture at all, so SfM cannot check it and the depth check must.
+ROOM = SyntheticRoom(textured="none", scan_spacing_m=1.5, scan_headings=6)
+
+
+@pytest.fixture(scope="module")
+def plain_stream(tmp_path_factory):
+    layout = write_synthetic_scene(tmp_path_factory.mktemp("dc") / "plain", ROOM)
+    return layout.stream("seq-50cm-60deg")
+
+
+@pytest.fixture(scope="module")
+def frames(plain_stream):
+    intr, frames = read_stream(plain_stream)
+    names = [f.name for f in frames]
+    return intr, names, {f.name: f.world_from_cam for f in frames}, {f.name: f.depth for f in frames}
+
+
+def test_right_poses_agree_and_wrong_conventions_see_through_surfaces(frames):
+    intr, names, poses, depths = frames
+    right = check_stream(names, poses, depths, intr)
+    assert len(right) > 10
+    assert np.median([p.violation for p in right]) < 0.005
+    assert np.median([p.overlap for p in right]) > 0.1 and np.median([p.agreement for p in right]) > 0.95
+    flipped = check_stream(names, {n: p @ BLENDER_FROM_OPENCV for n, p in poses.items()}, depths, intr)
+    assert not flipped or np.median([p.agreement for p in flipped]) < 0.2
+    scaled = {n: p.copy() for n, p in poses.items()}
+    for p in scaled.values():
+        p[:3, 3] = 1.3 * p[:3, 3] - 1.0
+    assert np.median([p.agreement for p in check_stream(names, scaled, depths, intr)]) < 0.3
+
+
+def test_consecutive_overlap_is_high_for_a_turn_and_zero_for_opposite_views(frames):
+    intr, names, poses, depths = frames
+    co = consecutive_overlap(names[:3], poses, depths, intr)  # 60 degree turns on one spot
+    assert all(0.05 < c < 1.0 for c in co)
+    far = {"a": world_from_cam_planar(PlanarPose(1.0, 1.5, 0.0)), "b": world_from_cam_planar(PlanarPose(1.0, 1.5, np.pi))}
+    d = {k: depths[names[0]] for k in far}
+    assert consecutive_overlap(["a", "b"], far, d, intr) == [0.0]
+
+
+def test_qa_passes_a_textureless_stream_on_depth_and_catches_a_flip(plain_stream, tmp_path):
+    report = qa.run_qa(plain_stream, tmp_path / "qa-right", QAParams())
+    assert not report.sfm_applicable  # plain paint: no features to match
+    assert report.passed, report.reasons
+    assert any("SfM cannot vouch" in w for w in report.warnings)
+    bad = tmp_path / "flipped"
+    shutil.copytree(plain_stream, bad)
+    _, fr = read_stream(bad)
+    for f in fr:
+        write_pose(frame_paths(bad, f.name)["pose"], f.world_from_cam @ BLENDER_FROM_OPENCV)
+    report = qa.run_qa(bad, tmp_path / "qa-flipped", QAParams())
+    assert not report.passed
+    assert any("land on the surface" in r for r in report.reasons)
+
+
+def test_one_wrong_pose_is_named(plain_stream, tmp_path):
+    bad = tmp_path / "one-wrong"
+    shutil.copytree(plain_stream, bad)
+    _, fr = read_stream(bad)
+    wrong = fr[4]
+    moved = wrong.world_from_cam.copy()
+    moved[:3, 3] += [0.6, -0.4, 0.0]
+    write_pose(frame_paths(bad, wrong.name)["pose"], moved)
+    report = qa.run_qa(bad, tmp_path / "qa", QAParams())
+    assert not report.passed
+    assert wrong.name in report.depth.bad_frames
