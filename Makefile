@@ -16,19 +16,21 @@ STAMP := $(VENV)/.installed-$(SETUP_HASH)
 
 RECIPE ?= mini
 OUT ?=
+WORKERS ?=
 BENCH ?=
 MAP ?=
 QUERY ?=
 FOCAL ?=
 
-.PHONY: help install dataset test bench relocalise forest clean-venv
+.PHONY: help install dataset test bench relocalise forest addon clean-venv
 
 help:
-	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>]  build a dataset (installs on first use)"
+	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>] [WORKERS=n] [RAY_ADDRESS=addr]  build a dataset (installs on first use)"
 	@echo "make test                                       run the test suite (installs on first use)"
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
 	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
+	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
 
 install: $(STAMP)
@@ -47,7 +49,7 @@ $(STAMP): requirements.txt requirements-lock.txt pyproject.toml
 	@echo "set-up complete ($(STAMP))"
 
 dataset: install
-	$(VENV)/bin/aclkit dataset --recipe $(RECIPE) $(if $(OUT),--out $(OUT))
+	$(VENV)/bin/aclkit dataset --recipe $(RECIPE) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
 
 test: install
 	$(PY) -m pytest -q
@@ -62,6 +64,11 @@ relocalise: install
 forest: install
 	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train
 	$(PY) -m policy.forest
+
+# The zip bundles a copy of aclkit/, pipeline/, policy/ and the wheels the stages import
+# (blender_addon/build_addon.py says which and why); it installs offline.
+addon: install
+	$(PY) blender_addon/build_addon.py
 
 clean-venv:
 	rm -rf $(VENV)

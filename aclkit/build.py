@@ -30,9 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from tqdm import tqdm
-
 from aclkit import fileio, recipe as recipes
+from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import Recipe, SceneSpec
 from aclkit.scene_format import SceneLayout, invalidate, verify_manifest, write_manifest
 
@@ -161,9 +160,11 @@ SCENE_STAGES: dict[str, StageFn | str] = {
     "scene": stage_scene,
     "scan": stage_scan,
     "render": stage_render,
+    "shade": "pipeline.vertex_lighting:stage_shade",
     "model": stage_model,
     "qa": stage_qa,
     "relocaliser": "policy.relocalise_tool:stage_relocaliser",
+    "uncertainty": "policy.uncertainty_maps:stage_uncertainty",
 }
 
 
@@ -213,7 +214,11 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         if _marker(work, stage).exists():
             continue
         log.info("%s: stage %s", spec.scene_id, stage)
-        problem = stage_function(stage)(spec, recipe_file, work)
+        try:
+            problem = stage_function(stage)(spec, recipe_file, work)
+        except OSError as e:  # a full disk, a vanished mount: the partial folder stays hidden, resumable
+            return SceneResult(spec.scene_id, spec.split, "failed",
+                               f"{stage}: write error {e.strerror or e} ({e.filename or work})")
         if problem:
             if stage == stages[0] and work.exists():
                 shutil.rmtree(work)
@@ -226,12 +231,35 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
 
 
+@dataclass(frozen=True)
+class SceneTask:
+    """One scene's work for ``run_scene_task``: small and picklable (it travels to pool or Ray workers)."""
+
+    spec: SceneSpec
+    recipe_file: Path
+    scene_dir: Path
+    stages: tuple[str, ...]
+
+
+def run_scene_task(task: SceneTask) -> SceneResult:
+    """Skip, upgrade or (re)build one scene; safe to run again after a crash (idempotent)."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")  # pool/Ray workers
+    done: list[str] = []
+    if task.scene_dir.is_dir() and not verify_manifest(task.scene_dir):
+        done = recorded_stages(task.scene_dir)
+        if set(task.stages) <= set(done):
+            return SceneResult(task.spec.scene_id, task.spec.split, "skipped")
+    return build_scene(task.spec, task.recipe_file, task.scene_dir, task.stages, done)
+
+
 def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str] = tuple(SCENE_STAGES),
-                  split: str | None = None) -> list[SceneResult]:
+                  split: str | None = None, executor: ExecutorConfig | None = None) -> list[SceneResult]:
     """Build (or resume) the dataset of ``recipe_name`` in ``out`` through ``stages``.
 
     ``split`` ("train" or "test") builds only that split's scenes; the
     dataset manifest is written once every scene of the recipe is complete.
+    ``executor`` spreads the scenes over local processes or a Ray cluster
+    (``aclkit.executor``); by default they are built one after another here.
     """
     if split not in (None, "train", "test"):
         raise ValueError(f"split must be 'train' or 'test', got {split!r}")
@@ -244,16 +272,9 @@ def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str
     log.info("recipe %s: %d scenes (%d train, %d test) -> %s", recipe.name, len(specs),
              recipe.splits.train, recipe.splits.test, out)
     require_stage(SCENE_BUILDER, "procedural scene generator", "issue #3")
-    results = []
-    for spec in tqdm([s for s in specs if split in (None, s.split)], desc="scenes", unit="scene"):
-        layout = SceneLayout(out / "scenes" / spec.scene_id)
-        done: list[str] = []
-        if layout.root.is_dir() and not verify_manifest(layout.root):
-            done = recorded_stages(layout.root)
-            if set(stages) <= set(done):
-                results.append(SceneResult(spec.scene_id, spec.split, "skipped"))
-                continue
-        results.append(build_scene(spec, out / "recipe.yaml", layout.root, stages, done))
+    tasks = [SceneTask(spec, out / "recipe.yaml", out / "scenes" / spec.scene_id, tuple(stages))
+             for spec in specs if split in (None, spec.split)]
+    results = run_tasks(run_scene_task, tasks, executor or ExecutorConfig(), desc="scenes", unit="scene")
     if all(not verify_manifest(out / "scenes" / s.scene_id) for s in specs):
         listed = [out / "recipe.yaml", out / "splits.yaml"]
         listed += [SceneLayout(out / "scenes" / s.scene_id).manifest for s in specs]

@@ -17,10 +17,12 @@ log = logging.getLogger("aclkit")
 
 def cmd_dataset(args: argparse.Namespace) -> int:
     from aclkit.build import StageMissing, build_dataset, summary_table
+    from aclkit.executor import ExecutorConfig
 
     out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
     try:
-        results = build_dataset(args.recipe, out, stages=tuple(args.stages.split(",")), split=args.split)
+        results = build_dataset(args.recipe, out, stages=tuple(args.stages.split(",")), split=args.split,
+                                executor=ExecutorConfig(workers=args.workers, ray_address=args.ray_address))
     except StageMissing as e:
         log.error("%s", e)
         return 3
@@ -98,6 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stages", default=",".join(SCENE_STAGES),
                    help=f"comma-separated scene stages to run, in order (default: {','.join(SCENE_STAGES)})")
     s.add_argument("--split", choices=["train", "test"], default=None, help="build only this split's scenes")
+    s.add_argument("--workers", type=int, default=1,
+                   help="scenes built at once in local processes (default 1: one after another)")
+    s.add_argument("--ray-address", default=None,
+                   help="run one task per scene on this Ray cluster ('auto', 'ray://host:10001', or 'local' for a "
+                        "private single-machine Ray); default: $RAY_ADDRESS if set, else local processes")
     s.set_defaults(func=cmd_dataset)
 
     s = sub.add_parser("recipes", help="list the embedded recipes")

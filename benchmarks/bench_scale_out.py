@@ -1,0 +1,58 @@
+"""`make dataset` serial vs 2 local worker processes vs 2 Ray workers, on the same 4-scene recipe.
+
+Stages scene + scan (Blender scene build in a subprocess, then the scan plan):
+the per-scene work that dominates a dataset build and parallelises across
+scenes. The ratios say what spreading scenes buys on this machine; on a
+2-core machine each Blender build already uses both cores part of the time,
+so the ideal is below 2x.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from aclkit import build
+from aclkit.executor import ExecutorConfig
+
+STAGES = ("scene", "scan")
+
+
+def _recipe(folder: Path) -> Path:
+    p = folder / "bench-tiny.yaml"
+    p.write_text(yaml.safe_dump({
+        "name": "bench-tiny", "seed": 5, "splits": {"train": 4, "test": 0},
+        "scene": {"rooms_min": 1, "rooms_max": 2, "area_min_m2": 14.0, "area_max_m2": 20.0,
+                  "area_mean_train_m2": 17.0, "area_mean_test_m2": 17.0, "texture_spacing_m": 0.05},
+        "map": {"resolution_m": 0.05, "min_traversable_m2": 3.0}}))
+    return p
+
+
+def _timed(recipe: Path, out: Path, executor: ExecutorConfig) -> float:
+    t = time.perf_counter()
+    results = build.build_dataset(recipe, out, stages=STAGES, executor=executor)
+    assert all(r.status == "complete" for r in results), [r.detail for r in results]
+    return time.perf_counter() - t
+
+
+def run() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        recipe = _recipe(tmp)
+        serial = _timed(recipe, tmp / "serial", ExecutorConfig(workers=1))
+        pool = _timed(recipe, tmp / "pool", ExecutorConfig(workers=2))
+        ray_s = _timed(recipe, tmp / "ray", ExecutorConfig(workers=2, ray_address="local"))
+    return {
+        "name": "scale_out",
+        "metrics": {
+            "serial_s": {"value": round(serial, 1), "unit": "s"},
+            "pool_2_workers_s": {"value": round(pool, 1), "unit": "s"},
+            "ray_2_workers_s": {"value": round(ray_s, 1), "unit": "s"},
+            "speedup_pool": {"value": round(serial / pool, 2), "unit": "x"},
+            "speedup_ray": {"value": round(serial / ray_s, 2), "unit": "x"},
+        },
+        "settings": {"scenes": 4, "stages": list(STAGES), "ray": "local single-machine (includes Ray start-up)"},
+    }

@@ -1,0 +1,150 @@
+"""Scale-out of `make dataset`: a local Ray head, a killed worker, a damaged file, a full disk.
+
+The same tiny recipe is built serially and on Ray; scene files must be
+identical (checksums), apart from the .blend, which Blender does not write
+byte-identically (its mesh, map and scan outputs are).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from aclkit import build, fileio
+from aclkit.executor import ExecutorConfig, run_tasks
+from aclkit.scene_format import is_complete
+
+STAGES = ("scene", "scan")
+NOT_BYTE_IDENTICAL = {"scene.blend"}
+
+
+def tiny_recipe(tmp_path: Path) -> Path:
+    p = tmp_path / "tiny.yaml"
+    p.write_text(yaml.safe_dump({
+        "name": "tiny", "seed": 11, "splits": {"train": 2, "test": 0},
+        "scene": {"rooms_min": 1, "rooms_max": 1, "area_min_m2": 12.0, "area_max_m2": 14.0,
+                  "area_mean_train_m2": 13.0, "area_mean_test_m2": 13.0, "texture_spacing_m": 0.05},
+        "map": {"resolution_m": 0.05, "min_traversable_m2": 3.0}}))
+    return p
+
+
+def checksums(dataset: Path) -> dict[str, dict[str, str]]:
+    out = {}
+    for scene in sorted((dataset / "scenes").iterdir()):
+        if scene.name.startswith("."):
+            continue
+        files = fileio.read_json(scene / "manifest.json")["files"]
+        out[scene.name] = {k: v["sha256"] for k, v in files.items() if Path(k).name not in NOT_BYTE_IDENTICAL}
+    return out
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("serial")
+    results = build.build_dataset(tiny_recipe(root), root / "data", stages=STAGES)
+    assert [r.status for r in results] == ["complete", "complete"]
+    return root / "data"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    """A Ray head on loopback, started the way a user starts a cluster's head node."""
+    port = _free_port()
+    tmp = tmp_path_factory.mktemp("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    ray_cli = Path(sys.executable).with_name("ray")
+    subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                    "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={tmp}", "--disable-usage-stats"],
+                   check=True, capture_output=True, env=env, timeout=120)
+    yield f"127.0.0.1:{port}"
+    subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, env=env, timeout=120)
+
+
+def _kill_first_scene_worker(stop: threading.Event, killed: list[int]) -> None:
+    """Wait for a Blender scene build, then SIGKILL it and the worker process that runs its task."""
+    while not stop.is_set() and not killed:
+        out = subprocess.run(["pgrep", "-f", "pipeline.build_scene"], capture_output=True, text=True).stdout.split()
+        for pid in map(int, out):
+            try:
+                parent = int(Path(f"/proc/{pid}/stat").read_text().split()[3])
+                os.kill(pid, signal.SIGKILL)
+                os.kill(parent, signal.SIGKILL)
+                killed.append(parent)
+                return
+            except (OSError, ValueError):
+                continue
+        time.sleep(0.2)
+
+
+def test_ray_build_survives_a_killed_worker_and_matches_the_serial_build(tmp_path, serial, ray_head):
+    stop, killed = threading.Event(), []
+    watcher = threading.Thread(target=_kill_first_scene_worker, args=(stop, killed), daemon=True)
+    watcher.start()
+    try:
+        results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES,
+                                      executor=ExecutorConfig(workers=2, ray_address=ray_head, retries=3))
+    finally:
+        stop.set()
+        watcher.join()
+    assert killed, "the test never caught a scene build to kill"
+    assert [r.status for r in results] == ["complete", "complete"]
+    assert checksums(tmp_path / "data") == checksums(serial)
+    assert not build.verify_dataset(tmp_path / "data")
+
+    # A damaged file: the next run notices the checksum and rebuilds that scene only.
+    scene = tmp_path / "data" / "scenes" / "tiny-train-01"
+    ply = scene / "mesh" / "scene.ply"
+    ply.write_bytes(ply.read_bytes()[:-100])
+    assert build.verify_dataset(tmp_path / "data")
+    again = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
+    assert [r.status for r in again] == ["skipped", "complete"]
+    assert checksums(tmp_path / "data") == checksums(serial)
+
+
+def _die_once(marker: str, item: int) -> int:
+    if not Path(marker).exists():
+        Path(marker).write_text("died")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return os.getpid()
+
+
+def test_local_pool_reruns_the_tasks_of_a_dead_worker(tmp_path):
+    from functools import partial
+
+    marker = tmp_path / "died"
+    pids = run_tasks(partial(_die_once, str(marker)), [0, 1, 2], ExecutorConfig(workers=2, retries=2))
+    assert marker.exists() and len(pids) == 3 and os.getpid() not in pids
+
+
+def test_a_full_disk_fails_the_scene_clearly_and_leaves_no_half_written_scene(tmp_path, serial, monkeypatch):
+    def full_disk(spec, recipe_file, work):
+        (work / "half.txt").write_text("half")
+        raise OSError(errno.ENOSPC, "No space left on device", str(work / "basis" / "scan.json"))
+
+    monkeypatch.setitem(build.SCENE_STAGES, "scan", full_disk)
+    results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
+    assert [r.status for r in results] == ["failed", "failed"]
+    assert "write error No space left on device" in results[0].detail and "scan.json" in results[0].detail
+    scenes = tmp_path / "data" / "scenes"
+    assert sorted(p.name for p in scenes.iterdir()) == [".tiny-train-00.partial", ".tiny-train-01.partial"]
+    assert not (tmp_path / "data" / "manifest.json").exists()
+    monkeypatch.undo()  # space again: the rerun resumes at the failed stage and completes
+    results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
+    assert [r.status for r in results] == ["complete", "complete"]
+    assert all(is_complete(scenes / s) for s in ("tiny-train-00", "tiny-train-01"))
