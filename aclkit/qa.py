@@ -30,11 +30,14 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
    named. Consecutive keyframes that re-observe little of each other are
    flagged.
 
-SfM needs matchable texture. When fewer than ``sfm_min_frames_fraction`` of
-the frames have ``sfm_min_matched_keypoints`` verified-matched keypoints (our
+SfM needs matchable texture and overlap. When fewer than
+``sfm_min_frames_fraction`` of the frames have ``sfm_min_matched_keypoints``
+verified-matched keypoints, or incremental mapping (which ignores the given
+poses) cannot register ``min_registered_fraction`` of the frames (our
 synthetic keyframe streams of plain walls and periodic patterns, 60 degrees
-apart), the SfM verdicts (a)-(c) become warnings and (d) decides: it catches
-the same convention errors (flipped axes, swapped rotations, wrong scale).
+apart), SfM cannot vouch for the stream either way: the SfM verdicts (a)-(c)
+become warnings and (d) decides. It catches the same convention errors
+(flipped axes, mirrored worlds, wrong scale, a misplaced frame).
 
 Outputs in ``out_dir`` (``SceneLayout(root).qa`` for a scene): ``report.json``
 (every number, the thresholds, pass/fail with reasons, warnings) and
@@ -76,7 +79,7 @@ log = logging.getLogger("aclkit.qa")
 
 REPORT = "report.json"
 SUMMARY = "summary.md"
-QA_VERSION = 2  # bump when a metric's definition changes: old reports are then recomputed
+QA_VERSION = 3  # bump when a metric's definition changes: old reports are then recomputed
 MIN_FRAMES = 3  # a similarity transform needs three centres; fewer frames cannot be checked
 MIN_DEPTH_SAMPLES = 100  # fewer triangulated observations with valid depth give no scale verdict
 
@@ -539,10 +542,11 @@ def advise(report: QAReport) -> list[str]:
     q, t = report.thresholds, report.triangulation
     notes = []
     if not report.sfm_applicable:
-        notes.append(f"SfM cannot vouch for this stream: only {sfm_coverage(report):.2f} of the frames have >= "
-                     f"{q.sfm_min_matched_keypoints} verified-matched keypoints (< {q.sfm_min_frames_fraction}; "
-                     f"textureless or periodic surfaces, little overlap); its verdicts are warnings here and the "
-                     f"depth check decides")
+        notes.append(f"SfM cannot vouch for this stream: {sfm_coverage(report):.2f} of the frames have >= "
+                     f"{q.sfm_min_matched_keypoints} verified-matched keypoints (needed: {q.sfm_min_frames_fraction}) "
+                     f"and incremental mapping registered {report.mapping.registered_fraction:.2f} of them (needed: "
+                     f"{q.min_registered_fraction}; textureless or periodic surfaces, keyframes with little "
+                     f"overlap); its verdicts are warnings here and the depth check decides")
         notes += [f"SfM: {r}" for r in judge_sfm(report)]
     if report.depth.unchecked_frames:
         notes.append(f"{len(report.depth.unchecked_frames)} frame(s) overlap no other frame in depth and were not "
@@ -770,7 +774,8 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
     report = QAReport(stream=stream_dir.name, num_frames=len(names), passed=False, reasons=[], warnings=[],
                       thresholds=params, intrinsics=asdict(intr), triangulation=tri_qa, mapping=map_qa,
                       trackability=track_qa, depth=depth_qa, sfm_applicable=False, pairs=pairs, frames=frames)
-    report.sfm_applicable = sfm_coverage(report) >= params.sfm_min_frames_fraction
+    report.sfm_applicable = (sfm_coverage(report) >= params.sfm_min_frames_fraction
+                             and map_qa.registered_fraction >= params.min_registered_fraction)
     report.reasons = judge(report)
     report.warnings = advise(report)
     report.passed = not report.reasons

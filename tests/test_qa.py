@@ -226,10 +226,12 @@ def test_textureless_stretch_is_flagged(workspace, tmp_path):
     for n in names[3:5]:  # two plain grey frames: no keypoints, so no verified matches
         fileio.write_color_png(frame_paths(stream, n)["color"], np.full((intr.height, intr.width, 3), 128, np.uint8))
     r = qa.run_qa(stream, tmp_path / "qa", QAParams())
-    assert not r.passed
     assert [(p.a, p.b) for p in r.trackability.weak_pairs] == list(zip(names[2:5], names[3:6]))
     assert all(p.inliers == 0 for p in r.trackability.weak_pairs)
-    assert _any(r.reasons, "textureless") and _any(r.reasons, f"{names[2]}->{names[3]} (0)")
+    # SfM cannot reconstruct across the grey frames, so it cannot vouch for the stream: the stretch is
+    # flagged, and the poses (which are right) are judged by depth.
+    assert not r.sfm_applicable and r.passed, r.reasons
+    assert _any(r.warnings, "textureless") and _any(r.warnings, f"{names[2]}->{names[3]} (0)")
     assert {f.name for f in r.frames if f.keypoints == 0} == set(names[3:5])
 
 
