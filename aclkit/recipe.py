@@ -145,9 +145,10 @@ class QAParams:
     max_rpe_translation_cm: float = 5.0  # mean over consecutive registered pairs
     max_rpe_rotation_deg: float = 5.0  # mean over consecutive registered pairs
     min_pair_inliers: int = 50  # verified matches between consecutive frames ("trackable")
-    # SfM can vouch for poses only where there is matchable texture. Plain walls and periodic patterns
-    # (what our scenes are made of) leave keyframes with almost no verified matches; then the SfM checks
-    # are reported as warnings and the texture-free depth check (aclkit.depth_consistency) decides.
+    # SfM can vouch for poses only where it reconstructs the stream (matchable texture, overlap, and
+    # min_registered_fraction registered). Plain walls and periodic patterns 60 degrees apart (what our
+    # scenes are made of) defeat it; then the SfM checks are reported as warnings and the texture-free
+    # depth check (aclkit.depth_consistency) decides.
     sfm_min_matched_keypoints: int = 30  # a frame with fewer verified-matched keypoints cannot be checked by SfM
     sfm_min_frames_fraction: float = 0.5  # SfM verdicts count when at least this fraction of frames can be checked
     depth_stride: int = 4  # every 4th pixel of each frame is projected into the others
@@ -202,8 +203,8 @@ class UncertaintyParams:
     n_wd_r: int = 1000  # random traversable frames rendered for U_wd
     lambda_wd_m: float = 0.05  # routing test radius and pixel-to-point association radius
     n_wd_p: int = 16384  # points of the world-driven map
-    wd_pixel_step: int = 4  # every 4th pixel (rows and columns) of a U_wd frame is routed
-    wd_candidate_factor: int = 4  # the scene-model points are subsampled to this x n_wd_p before aggregation
+    wd_pixel_step: int = 8  # every 8th pixel (rows and columns) of a U_wd frame: the FAST_QUERY keypoint grid
+    wd_candidate_factor: int = 2  # the scene-model points are subsampled to this x n_wd_p before aggregation
     test_starts: int = 100  # start poses per scene
     test_start_min_distance_m: float = 1.0  # from every position with U_cd <= test_start_max_uncertainty
     test_start_max_uncertainty: float = 0.5
@@ -234,6 +235,46 @@ def validate_uncertainty(u: UncertaintyParams, where: Path | str) -> Uncertainty
 
 
 @dataclass
+class ShadeParams:
+    """Lit vertex colours for the fast renderer (``pipeline.vertex_lighting``, the ``shade`` stage).
+
+    Metres and counts. Measured on the mini and acl-synthetic scenes: the two
+    exposure factors come out near 1 (direct 0.99-1.01, indirect 1.09-1.18)
+    and the grey specular term near 0.03, i.e. the model is close to Cycles.
+    """
+
+    max_edge_m: float = 0.1  # lighting resolution: longer edges are split (plain walls are meshed at 0.5 m)
+    light_samples: int = 4  # shadow rays per light and vertex: a light_samples^2 stratified grid
+    penumbra_samples: int = 8  # a further penumbra_samples^2 where the first pass is neither all lit nor all dark
+    indirect_spacing_m: float = 0.12  # indirect light is gathered at one point per voxel of this side per surface
+    indirect_rays: int = 256  # cosine-distributed gather rays per such point (rounded to a square)
+    bounces: int = 4  # diffuse interreflections (Cycles' default Diffuse bounces is 4)
+    calibrate: bool = True  # fit the exposure to the scene's Cycles basis frames (else the physical model as is)
+    calibration_stride_px: int = 3  # every n-th pixel of every n-th row of each basis frame
+    calibration_max_pixels: int = 150_000  # at most this many pixels in one fit (drawn with the stage's seed)
+    seed_stream: int = 11  # the stage's random draws are seeded with (scene seed, seed_stream)
+
+
+def validate_shade(p: ShadeParams, where: Path | str) -> ShadeParams:
+    """Range checks of the shade-stage settings."""
+
+    def need(ok: bool, key: str, msg: str) -> None:
+        if not ok:
+            raise FormatError(where, f"key 'shade.{key}': {msg}")
+
+    need(0.01 <= p.max_edge_m <= 2.0, "max_edge_m", "must lie in [0.01, 2] m")
+    need(p.light_samples >= 1, "light_samples", "must be >= 1")
+    need(p.penumbra_samples >= 0, "penumbra_samples", "must be >= 0")
+    need(p.indirect_spacing_m >= 0.01, "indirect_spacing_m", "must be >= 0.01 m")
+    need(p.indirect_rays >= 1, "indirect_rays", "must be >= 1")
+    need(p.bounces >= 0, "bounces", "must be >= 0")
+    need(p.calibration_stride_px >= 1, "calibration_stride_px", "must be >= 1")
+    need(p.calibration_max_pixels >= 100, "calibration_max_pixels", "must be >= 100")
+    need(p.seed_stream >= 0, "seed_stream", "must be >= 0")
+    return p
+
+
+@dataclass
 class Splits:
     train: int = 1
     test: int = 1
@@ -251,6 +292,7 @@ class Recipe:
     map: MapParams = field(default_factory=MapParams)
     scan: ScanParams = field(default_factory=ScanParams)
     render: RenderParams = field(default_factory=RenderParams)
+    shade: ShadeParams = field(default_factory=ShadeParams)
     sensor: SensorParams = field(default_factory=SensorParams)
     qa: QAParams = field(default_factory=QAParams)
     uncertainty: UncertaintyParams = field(default_factory=UncertaintyParams)

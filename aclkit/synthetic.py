@@ -62,19 +62,22 @@ def noise_color(seed: int = 0, n_waves: int = 24, min_period: float = 0.15, max_
 
 def box_room(size: tuple[float, float, float] = (4.0, 3.0, 2.5), spacing: float = 0.05,
              color_fn=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """An inward-facing closed box room [0, sx] x [0, sy] x [0, sz] (z up), densely tessellated.
+    """A closed box room [0, sx] x [0, sy] x [0, sz] (z up), densely tessellated.
+
+    Its triangles' geometric normals point out of the room (the ray casters
+    here ignore facing; code that shades must flip them).
 
     Returns vertices (N, 3) float64 metres, triangles (M, 3) int32, colours (N, 3) uint8.
     """
     color_fn = color_fn or checker_color()
     sx, sy, sz = size
-    faces = [  # origin, edge_u, edge_v with edge_u x edge_v pointing into the room
-        ((0, 0, 0), (0, sy, 0), (sx, 0, 0)),  # floor, normal +z
-        ((0, 0, sz), (sx, 0, 0), (0, sy, 0)),  # ceiling, normal -z
-        ((0, 0, 0), (sx, 0, 0), (0, 0, sz)),  # wall y = 0, normal +y
-        ((0, sy, 0), (0, 0, sz), (sx, 0, 0)),  # wall y = sy, normal -y
-        ((0, 0, 0), (0, 0, sz), (0, sy, 0)),  # wall x = 0, normal +x
-        ((sx, 0, 0), (0, sy, 0), (0, 0, sz)),  # wall x = sx, normal -x
+    faces = [  # origin, edge_u, edge_v; edge_u x edge_v points out of the room
+        ((0, 0, 0), (0, sy, 0), (sx, 0, 0)),  # floor
+        ((0, 0, sz), (sx, 0, 0), (0, sy, 0)),  # ceiling
+        ((0, 0, 0), (sx, 0, 0), (0, 0, sz)),  # wall y = 0
+        ((0, sy, 0), (0, 0, sz), (sx, 0, 0)),  # wall y = sy
+        ((0, 0, 0), (0, 0, sz), (0, sy, 0)),  # wall x = 0
+        ((sx, 0, 0), (0, sy, 0), (0, 0, sz)),  # wall x = sx
     ]
     verts, tris, cols = [], [], []
     offset = 0

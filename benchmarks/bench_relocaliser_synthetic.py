@@ -7,9 +7,13 @@ The forest is adapted to that stream. Query poses:
 * random: uniform over the traversable map, random heading, camera at 1 m
   (the paper's No-movement setting; it reports ~9% on its hard test starts).
 
-Each query pose is rendered twice: by Cycles (as the basis stream) and by the
-Mitsuba fast renderer the training side uses. The accuracy difference between
-the two is the colour gap between the renderers.
+Each query pose is rendered three times: by Cycles (as the basis stream), by
+the Mitsuba fast renderer the training side uses (``scene_renderer``: the lit
+mesh of the "shade" stage, ``pipeline.vertex_lighting``), and by the same
+renderer on the unlit albedo mesh (``mesh/scene.ply``, what the fast renderer
+showed before the shade stage). The accuracy differences are the colour gap
+between the renderers; the colour error (mean absolute difference in 8-bit
+levels from the Cycles frame, where both have depth) measures it directly.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +31,8 @@ import numpy as np
 from aclkit import fileio
 from aclkit.conventions import Intrinsics, PlanarPose, planar_from_world_from_cam, world_from_cam_planar
 from aclkit.recipe import load_recipe, scene_specs, to_dict
-from aclkit.scene_format import Frame, SceneLayout, read_traversable_map, write_frame, write_intrinsics
+from aclkit.scene_format import (Frame, SceneLayout, read_frame, read_traversable_map, write_frame,
+                                 write_intrinsics)
 
 N_QUERIES = 25  # per kind
 SEED = 7
@@ -75,9 +81,14 @@ def run() -> dict:
         intr = Intrinsics(**plan["intrinsics"])
         queries = _query_poses(plan, read_traversable_map(SceneLayout(scene).traversable_map), rng)
 
-        from policy.renderer import MitsubaRenderer
+        from pipeline.vertex_lighting import shade_scene
+        from policy.renderer import MitsubaRenderer, scene_renderer
 
-        fast = MitsubaRenderer(SceneLayout(scene).mesh, intr)
+        t0 = time.perf_counter()
+        shade = shade_scene(scene, spec.seed, recipe.shade)  # what the dataset's "shade" stage does
+        shade_s = time.perf_counter() - t0
+        renderers = {"fast_renderer": scene_renderer(scene, intr),  # the lit mesh
+                     "fast_renderer_unlit": MitsubaRenderer(SceneLayout(scene).mesh, intr)}
         for kind, poses in queries.items():
             # Cycles frames of the query poses: the same renderer job, on a copy holding only the queries.
             qscene = work / f"query-{kind}"
@@ -88,16 +99,26 @@ def run() -> dict:
             fileio.write_json(SceneLayout(qscene).scan_plan, qplan)
             subprocess.run(render + [str(qscene)], check=True, capture_output=True)
             cycles_dir = SceneLayout(qscene).stream(plan["stream"])
-            fast_dir = work / f"fast-{kind}"
-            write_intrinsics(fast_dir / "intrinsics.yaml", intr)
-            for i, p in enumerate(poses):
-                frame = fast.render(p)
-                write_frame(fast_dir, Frame(f"frame-{i:06d}", frame.color, frame.depth, p))
             acc_c, ms = _accuracy(basis, cycles_dir, work / f"out-cycles-{kind}")
-            acc_f, _ = _accuracy(basis, fast_dir, work / f"out-fast-{kind}")
             metrics[f"accuracy_{kind}_cycles_frames"] = {"value": round(acc_c, 1), "unit": "%"}
-            metrics[f"accuracy_{kind}_fast_renderer_frames"] = {"value": round(acc_f, 1), "unit": "%"}
+            cycles = [read_frame(cycles_dir, f"frame-{i:06d}", intr) for i in range(len(poses))]
+            for which, fast in renderers.items():
+                fast_dir = work / f"{which}-{kind}"
+                write_intrinsics(fast_dir / "intrinsics.yaml", intr)
+                errors = []
+                for i, p in enumerate(poses):
+                    frame = fast.render(p)
+                    write_frame(fast_dir, Frame(f"frame-{i:06d}", frame.color, frame.depth, p))
+                    both = (frame.depth > 0) & (cycles[i].depth > 0)
+                    errors.append(np.abs(frame.color[both].astype(float) - cycles[i].color[both]).mean())
+                acc_f, _ = _accuracy(basis, fast_dir, work / f"out-{which}-{kind}")
+                metrics[f"accuracy_{kind}_{which}_frames"] = {"value": round(acc_f, 1), "unit": "%"}
+                metrics[f"colour_error_{kind}_{which}"] = {"value": round(float(np.mean(errors)), 2),
+                                                           "unit": "levels"}
+            gap = acc_c - metrics[f"accuracy_{kind}_fast_renderer_frames"]["value"]
+            metrics[f"accuracy_gap_{kind}_cycles_minus_fast"] = {"value": round(gap, 1), "unit": "points"}
             metrics[f"query_ms_median_{kind}"] = {"value": round(ms, 1), "unit": "ms"}
+        metrics["shade_stage_s"] = {"value": round(shade_s, 1), "unit": "s"}
     return {
         "name": "relocaliser_synthetic",
         "metrics": metrics,
@@ -105,5 +126,9 @@ def run() -> dict:
                      "basis_frames": len(plan["keyframes"]), "queries_per_kind": N_QUERIES,
                      "near": "keyframe + N(0, 10 cm) in x, y and N(0, 10 deg) yaw, level camera at 1 m",
                      "random": "uniform free cell, uniform yaw, camera at 1 m", "seed": SEED,
-                     "forest": "the shipped forest (split functions trained on the acl-synthetic train split)"},
+                     "forest": "the shipped forest (split functions trained on the acl-synthetic train split)",
+                     "fast_renderer": "scene_renderer: mesh/scene_lit.ply (shade stage); _unlit: mesh/scene.ply",
+                     "shade": {"exposure": shade["exposure"], "held_out": shade.get("held_out"),
+                               "vertices": shade["vertices"], "triangles": shade["triangles"],
+                               "seconds": shade["seconds"]}},
     }

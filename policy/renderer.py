@@ -4,6 +4,9 @@ The scene mesh carries its appearance in per-vertex colours (``mesh/scene.ply``,
 see ``datasets/FORMAT.md``), so a frame is pure ray casting: one ray per
 pixel centre, the hit's z-depth and its interpolated vertex colour. No
 lighting is computed here; the mesh's colours are what the scene looks like.
+For a procedural scene those of ``mesh/scene.ply`` are the unlit albedo; the
+"shade" stage (``pipeline.vertex_lighting``) bakes the Cycles-like lighting
+into ``mesh/scene_lit.ply``, which ``scene_renderer`` prefers.
 
 ``MitsubaRenderer`` casts with Mitsuba 3 / Dr.Jit (``llvm_ad_rgb`` on the CPU,
 ``cuda_ad_rgb`` on a GPU); the pose enters the kernel as opaque variables, so
@@ -176,9 +179,25 @@ class Open3DRenderer:
         return _assemble(col, np.where(valid, t_hit, 0.0), self._z, self.intr, self.supersample, self.max_depth)
 
 
-def scene_renderer(scene_dir: Path | str, intr: Intrinsics, supersample: int = 1, max_depth: float = math.inf,
-                   variant: str | None = None) -> MitsubaRenderer:
-    """The fast renderer of a dataset scene folder at ``intr``: the one place that picks the scene's mesh file."""
+def scene_mesh_for_rendering(scene_dir: Path | str) -> Path:
+    """The mesh file ``scene_renderer`` shows: the lit mesh when the scene has one, else the albedo mesh."""
     from aclkit.scene_format import SceneLayout
 
-    return MitsubaRenderer(SceneLayout(scene_dir).mesh, intr, supersample, max_depth, variant)
+    layout = SceneLayout(scene_dir)
+    return layout.lit_mesh if layout.lit_mesh.is_file() else layout.mesh
+
+
+def scene_renderer(scene_dir: Path | str, intr: Intrinsics, supersample: int = 1, max_depth: float = math.inf,
+                   variant: str | None = None) -> MitsubaRenderer:
+    """The fast renderer of a dataset scene folder at ``intr``: the one place that picks the scene's mesh file.
+
+    It renders ``mesh/scene_lit.ply`` (the "shade" stage's lit, display-referred
+    colours, which look like the scene's Cycles frames) when the scene has it.
+    Without it (a scene built before that stage, or an imported scan, whose
+    colours are its captured appearance) it falls back to ``mesh/scene.ply``:
+    for a procedural scene that is the *unlit albedo*, brighter and flatter
+    than Cycles' frames (the relocaliser localises such frames markedly worse;
+    ``benchmarks/results/relocaliser_synthetic.json``). Depth is the same
+    either way: the lit mesh is the same surface, finer tessellated.
+    """
+    return MitsubaRenderer(scene_mesh_for_rendering(scene_dir), intr, supersample, max_depth, variant)

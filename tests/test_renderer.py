@@ -151,3 +151,27 @@ def test_mesh_ply_round_trip_is_deterministic(tmp_path):
         write_mesh_ply(tmp_path / "c.ply", v, t, c.astype(float))
     with pytest.raises(FormatError, match="indices"):
         write_mesh_ply(tmp_path / "c.ply", v, t + len(v), c)
+
+
+def test_scene_renderer_prefers_the_lit_mesh_and_falls_back_to_the_albedo_mesh(tmp_path):
+    from aclkit.scene_format import SceneLayout
+    from pipeline.vertex_lighting import subdivide_long_edges
+    from policy.renderer import scene_mesh_for_rendering, scene_renderer
+
+    layout = SceneLayout(tmp_path / "scene")
+    verts, tris, cols = box_room(ROOM, spacing=0.5, color_fn=CHECKER)
+    write_mesh_ply(layout.mesh, verts, tris, cols)
+    pose = world_from_cam_planar(POSES[0])
+    albedo = scene_renderer(layout.root, INTR).render(pose)
+    assert scene_mesh_for_rendering(layout.root) == layout.mesh
+    # A lit mesh is the same surface, finer: a uniform colour tells which mesh was rendered.
+    v2, t2, _ = subdivide_long_edges(verts, tris, np.zeros((len(verts), 1)), 0.2)
+    write_mesh_ply(layout.lit_mesh, v2, t2, np.full((len(v2), 3), 77, np.uint8))
+    lit = scene_renderer(layout.root, INTR).render(pose)
+    assert scene_mesh_for_rendering(layout.root) == layout.lit_mesh
+    assert (lit.color[lit.depth > 0] == 77).all() and not (albedo.color == 77).all()
+    # Subdividing moved no surface. Mitsuba's ray-triangle test is not watertight, though: in this
+    # axis-aligned room seen from an axis-aligned pose a few rays meet an edge exactly and slip through.
+    both = (lit.depth > 0) & (albedo.depth > 0)
+    np.testing.assert_allclose(lit.depth[both], albedo.depth[both], atol=1e-4)
+    assert both.mean() > 0.998
