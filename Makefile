@@ -8,21 +8,25 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
 # Debian packages the stack needs beyond a base image: Open3D loads libusb,
-# Mitsuba's LLVM backend needs LLVM 19 (LLVM 15 aborts in the path tracer).
-APT_PACKAGES := libusb-1.0-0 libllvm19
+# Mitsuba's LLVM backend needs LLVM 19 (LLVM 15 aborts in the path tracer),
+# the evaluation report's test renders the HTML in headless Chromium.
+APT_PACKAGES := libusb-1.0-0 libllvm19 chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 SETUP_HASH := $(shell cat requirements.txt requirements-lock.txt pyproject.toml | sha256sum | cut -c1-12)-$(shell echo $(APT_PACKAGES) | sha256sum | cut -c1-6)
 STAMP := $(VENV)/.installed-$(SETUP_HASH)
 
 RECIPE ?= mini
 OUT ?=
+DATA ?= data/mini
+METHODS ?= all
 WORKERS ?=
 BENCH ?=
 MAP ?=
 QUERY ?=
 FOCAL ?=
+CONFIG ?= cpu-small
 
-.PHONY: help install dataset test bench relocalise forest addon clean-venv
+.PHONY: help install dataset test bench relocalise forest addon eval train clean-venv
 
 help:
 	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>] [WORKERS=n] [RAY_ADDRESS=addr]  build a dataset (installs on first use)"
@@ -30,7 +34,9 @@ help:
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
 	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
+	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n]  baselines + policies -> OUT/report.html"
 	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
+	@echo "make train [CONFIG=cpu-small]                   PPO on the policy/configs/<CONFIG>.yaml run -> runs/<name>/ (resumes)"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
 
 install: $(STAMP)
@@ -65,10 +71,18 @@ forest: install
 	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train
 	$(PY) -m policy.forest
 
+eval: install
+	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS))
+
 # The zip bundles a copy of aclkit/, pipeline/, policy/ and the wheels the stages import
 # (blender_addon/build_addon.py says which and why); it installs offline.
 addon: install
 	$(PY) blender_addon/build_addon.py
+
+# PPO training (policy/train.py): TensorBoard logs, checkpoints and the exported policy in runs/<name>/;
+# rerunning resumes from the newest checkpoint.
+train: install
+	$(PY) -m policy.train --config $(CONFIG)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -118,8 +119,13 @@ def _read_written_depth(directory: Path) -> np.ndarray:
     return depth
 
 
-def render_stream(scene_dir: Path | str, recipe_path: str) -> dict:
-    """Render the dense basis stream of ``scene_dir`` (resuming), then link the sparse one."""
+def render_stream(scene_dir: Path | str, recipe_path: str,
+                  progress: Callable[[int, int], None] | None = None) -> dict:
+    """Render the dense basis stream of ``scene_dir`` (resuming), then link the sparse one.
+
+    ``progress(done, total)``, when given, is called after each written frame (the
+    Blender add-on shows it and cancels between frames).
+    """
     import bpy
     from mathutils import Matrix
 
@@ -169,6 +175,8 @@ def render_stream(scene_dir: Path | str, recipe_path: str) -> dict:
                     depth = noisy_depth(depth, intr, recipe.sensor, rng)
                 color = fileio.read_color(colour_png, (intr.height, intr.width))
                 write_frame(dense, Frame(key["name"], color, depth, recorded[key["name"]]))
+                if progress is not None:
+                    progress(len(done) + len(seconds), len(plan["keyframes"]))
         finally:
             shutil.rmtree(work, ignore_errors=True)
 
