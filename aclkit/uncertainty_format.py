@@ -1,0 +1,324 @@
+"""Readers and writers of a scene's uncertainty stage outputs (``<scene>/uncertainty/``, ``test_starts.txt``).
+
+The stage itself lives in ``policy.uncertainty_maps``; this module holds only
+the file format (numpy, no renderer or relocaliser imports), so the
+environment and the evaluation can read the maps cheaply. The written
+specification is ``datasets/FORMAT.md``.
+
+Files::
+
+    uncertainty/lattice.npz         the pose lattice: relocaliser and camera-uncertainty results of every
+                                    lattice node x heading (``PoseLattice``)
+    uncertainty/camera_driven.npy   (H, W) float32 U_cd on the grid of maps/traversable.yaml, -1 off the map
+    uncertainty/world_driven.npy    (P, 4) float32 x, y, z (world, metres), U_wd
+    test_starts.txt                 '#' comment lines, then one "x y yaw" (m, m, rad) per line
+
+Every reader validates shape, dtype and value ranges and raises ``FormatError``
+naming the file and the problem; every writer validates first and writes
+atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from aclkit import fileio
+from aclkit.conventions import PlanarPose, wrap_yaw
+from aclkit.fileio import FormatError
+from aclkit.scene_format import SceneLayout, TraversableMap, read_traversable_map
+
+LATTICE_FORMAT = "aclkit-pose-lattice"
+LATTICE_VERSION = 1
+LATTICE_FILE = "lattice.npz"
+CAMERA_DRIVEN_FILE = "camera_driven.npy"
+WORLD_DRIVEN_FILE = "world_driven.npy"
+OFF_MAP = -1.0  # U_cd of a cell where the agent cannot be
+MAX_HYPOTHESES = 4  # the relocaliser returns at most this many, best first
+CU_NONE = 100.0  # camera uncertainty (deg and cm) of a missing estimate or a failed ICP
+
+
+def uncertainty_dir(scene_dir: Path | str) -> Path:
+    return SceneLayout(scene_dir).uncertainty
+
+
+def lattice_path(scene_dir: Path | str) -> Path:
+    return uncertainty_dir(scene_dir) / LATTICE_FILE
+
+
+def camera_driven_path(scene_dir: Path | str) -> Path:
+    return uncertainty_dir(scene_dir) / CAMERA_DRIVEN_FILE
+
+
+def world_driven_path(scene_dir: Path | str) -> Path:
+    return uncertainty_dir(scene_dir) / WORLD_DRIVEN_FILE
+
+
+# ------------------------------------------------------------------ the pose lattice
+
+
+@dataclass
+class PoseLattice:
+    """Relocaliser results on a lattice of traversable positions x uniformly spaced headings.
+
+    N nodes, K headings (yaw_k = 2 pi k / K, the ``PlanarPose`` yaw; camera
+    at 1 m, level). Frames were rendered with the scene's fast renderer at the
+    intrinsics of its dense basis stream and localised with the adapted
+    relocaliser (``FAST_QUERY`` settings).
+
+    positions: (N, 2) float64 world x, y (metres) of the nodes.
+    headings: (K,) float64 radians.
+    spacing_m: lattice spacing (metres).
+    hypotheses: (N, K, 4, 4, 4) float32 the relocaliser's ranked world_from_cam hypotheses (NaN past
+        ``n_hypotheses``).
+    n_hypotheses: (N, K) int8 in 0..4 (0 = no estimate).
+    error_deg, error_cm: (N, K) float32 error of hypothesis 0 against the true pose (inf when none).
+    cu_deg, cu_cm: (N, K) float32 camera uncertainty (colored-ICP relative pose) of hypothesis 0;
+        100 when there is no estimate or the ICP failed.
+    seen_wd_mean: optional (N, K) float32 mean U_wd of the world-driven points the frame sees
+        (NaN when it sees none); used to measure the agreement of U_cd and U_wd.
+    """
+
+    positions: np.ndarray
+    headings: np.ndarray
+    spacing_m: float
+    hypotheses: np.ndarray
+    n_hypotheses: np.ndarray
+    error_deg: np.ndarray
+    error_cm: np.ndarray
+    cu_deg: np.ndarray
+    cu_cm: np.ndarray
+    seen_wd_mean: np.ndarray | None = None
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.positions)
+
+    @property
+    def n_headings(self) -> int:
+        return len(self.headings)
+
+    def nearest(self, x: float, y: float, yaw: float) -> tuple[int, int]:
+        """(node index, heading index) of the lattice pose nearest to (x, y, yaw): Euclidean in x, y;
+        the heading whose yaw is closest (wrapped)."""
+        d2 = (self.positions[:, 0] - x) ** 2 + (self.positions[:, 1] - y) ** 2
+        k = self.n_headings
+        return int(np.argmin(d2)), int(round(wrap_yaw(yaw) / (2.0 * math.pi / k))) % k
+
+    def success(self, cm: float = 5.0, deg: float = 5.0) -> np.ndarray:
+        """(N, K) bool: hypothesis 0 within ``cm`` and ``deg`` of the truth (both strictly below)."""
+        return (self.error_cm < cm) & (self.error_deg < deg)
+
+    def camera_driven(self, cm: float = 5.0, deg: float = 5.0) -> np.ndarray:
+        """(N,) float64 U_cd of every node: 1 - the fraction of its K frames localised within cm / deg."""
+        return 1.0 - self.success(cm, deg).mean(axis=1)
+
+
+def check_lattice(lat: PoseLattice, where: Path | str) -> PoseLattice:
+    """Validate shapes, dtypes and value ranges; FormatError naming ``where``."""
+    def need(ok: bool, problem: str) -> None:
+        if not ok:
+            raise FormatError(where, problem)
+
+    pos = np.asarray(lat.positions)
+    need(pos.ndim == 2 and pos.shape[1] == 2 and len(pos) > 0,
+         f"positions: expected (N, 2) with N >= 1, got {pos.shape}")
+    need(bool(np.all(np.isfinite(pos))), "positions: not finite")
+    n = len(pos)
+    hd = np.asarray(lat.headings)
+    need(hd.ndim == 1 and len(hd) > 0, f"headings: expected (K,) with K >= 1, got {hd.shape}")
+    k = len(hd)
+    need(bool(np.allclose(hd, 2.0 * np.pi * np.arange(k) / k, atol=1e-9)), "headings: expected 2 pi k / K")
+    need(math.isfinite(lat.spacing_m) and lat.spacing_m > 0, f"spacing_m: {lat.spacing_m} must be positive")
+    shapes = {"hypotheses": ((n, k, MAX_HYPOTHESES, 4, 4), np.float32), "n_hypotheses": ((n, k), np.int8),
+              "error_deg": ((n, k), np.float32), "error_cm": ((n, k), np.float32),
+              "cu_deg": ((n, k), np.float32), "cu_cm": ((n, k), np.float32)}
+    if lat.seen_wd_mean is not None:
+        shapes["seen_wd_mean"] = ((n, k), np.float32)
+    for name, (shape, dtype) in shapes.items():
+        a = getattr(lat, name)
+        need(isinstance(a, np.ndarray) and a.shape == shape and a.dtype == dtype,
+             f"{name}: expected {shape} {np.dtype(dtype).name}, got "
+             f"{getattr(a, 'shape', None)} {getattr(a, 'dtype', None)}")
+    nh = lat.n_hypotheses
+    need(bool(np.all((nh >= 0) & (nh <= MAX_HYPOTHESES))), f"n_hypotheses: values outside 0..{MAX_HYPOTHESES}")
+    filled = np.arange(MAX_HYPOTHESES)[None, None, :] < nh[..., None]
+    need(bool(np.all(np.isfinite(lat.hypotheses[filled]))), "hypotheses: a listed hypothesis is not finite")
+    need(bool(np.all(np.isnan(lat.hypotheses[~filled]))), "hypotheses: slots past n_hypotheses must be NaN")
+    none = nh == 0
+    for name in ("error_deg", "error_cm"):
+        a = getattr(lat, name)
+        need(bool(np.all(np.isposinf(a[none]))), f"{name}: must be inf where there is no estimate")
+        need(bool(np.all(np.isfinite(a[~none]) & (a[~none] >= 0))), f"{name}: must be finite and >= 0 for estimates")
+    for name in ("cu_deg", "cu_cm"):
+        a = getattr(lat, name)
+        need(bool(np.all(np.isfinite(a) & (a >= 0) & (a <= CU_NONE))), f"{name}: values outside [0, {CU_NONE}]")
+        need(bool(np.all(a[none] == CU_NONE)), f"{name}: must be {CU_NONE} where there is no estimate")
+    if lat.seen_wd_mean is not None:
+        s = lat.seen_wd_mean
+        need(bool(np.all(np.isnan(s) | ((s >= 0) & (s <= 1)))), "seen_wd_mean: values outside [0, 1] (or NaN)")
+    return lat
+
+
+def write_lattice(scene_dir: Path | str, lat: PoseLattice, meta: dict[str, Any]) -> Path:
+    """Write ``uncertainty/lattice.npz`` atomically; ``meta`` (JSON) records the settings that made it."""
+    path = lattice_path(scene_dir)
+    check_lattice(lat, path)
+    arrays = {"meta": np.array(json.dumps({"format": LATTICE_FORMAT, "version": LATTICE_VERSION, **meta})),
+              "positions": np.asarray(lat.positions, np.float64), "headings": np.asarray(lat.headings, np.float64),
+              "spacing_m": np.array(float(lat.spacing_m)), "hypotheses": lat.hypotheses,
+              "n_hypotheses": lat.n_hypotheses, "error_deg": lat.error_deg, "error_cm": lat.error_cm,
+              "cu_deg": lat.cu_deg, "cu_cm": lat.cu_cm}
+    if lat.seen_wd_mean is not None:
+        arrays["seen_wd_mean"] = lat.seen_wd_mean
+    with fileio.atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+    return path
+
+
+def read_lattice_meta(scene_dir: Path | str) -> dict[str, Any]:
+    """The settings record of ``uncertainty/lattice.npz`` (FormatError when missing or damaged)."""
+    return _load_lattice(lattice_path(scene_dir))[1]
+
+
+def read_lattice(scene_dir: Path | str) -> PoseLattice:
+    """``uncertainty/lattice.npz`` of a scene, validated."""
+    return _load_lattice(lattice_path(scene_dir))[0]
+
+
+def _load_lattice(path: Path) -> tuple[PoseLattice, dict[str, Any]]:
+    if not path.is_file():
+        raise FormatError(path, "pose lattice not found (run the dataset's uncertainty stage)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta.get("format") != LATTICE_FORMAT:
+                raise FormatError(path, f"not a pose lattice (format {meta.get('format')!r})")
+            if meta.get("version") != LATTICE_VERSION:
+                raise FormatError(path, f"pose lattice version {meta.get('version')}, "
+                                        f"this reader knows {LATTICE_VERSION}")
+            lat = PoseLattice(z["positions"], z["headings"], float(z["spacing_m"]), z["hypotheses"],
+                              z["n_hypotheses"], z["error_deg"], z["error_cm"], z["cu_deg"], z["cu_cm"],
+                              z["seen_wd_mean"] if "seen_wd_mean" in z.files else None)
+    except FormatError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        raise FormatError(path, f"unreadable pose lattice: {e}") from e
+    return check_lattice(lat, path), meta
+
+
+# ----------------------------------------------------------- camera-driven map U_cd
+
+
+def check_camera_driven(u: np.ndarray, tmap: TraversableMap, where: Path | str) -> np.ndarray:
+    u = np.asarray(u)
+    if u.dtype != np.float32 or u.shape != tmap.shape:
+        raise FormatError(where, f"expected {tmap.shape} float32 (the traversable map's grid), got {u.shape} {u.dtype}")
+    free = tmap.free
+    on = u[free]
+    if not np.all(np.isfinite(on) & (on >= 0) & (on <= 1)):
+        raise FormatError(where, "U_cd must lie in [0, 1] on every traversable cell")
+    if not np.all(u[~free] == OFF_MAP):
+        raise FormatError(where, f"cells off the traversable area must hold {OFF_MAP}")
+    return u
+
+
+def write_camera_driven(scene_dir: Path | str, u: np.ndarray) -> Path:
+    path = camera_driven_path(scene_dir)
+    tmap = read_traversable_map(SceneLayout(scene_dir).traversable_map)
+    check_camera_driven(u, tmap, path)
+    with fileio.atomic_path(path) as tmp:
+        np.save(tmp, u)
+    return path
+
+
+def read_camera_driven(scene_dir: Path | str) -> tuple[np.ndarray, TraversableMap]:
+    """(H, W) float32 U_cd on the grid of maps/traversable.yaml (-1 off the traversable area) and that map."""
+    path = camera_driven_path(scene_dir)
+    tmap = read_traversable_map(SceneLayout(scene_dir).traversable_map)
+    return check_camera_driven(_load_npy(path, "camera-driven map"), tmap, path), tmap
+
+
+# ------------------------------------------------------------ world-driven points U_wd
+
+
+def check_world_driven(points: np.ndarray, where: Path | str) -> np.ndarray:
+    p = np.asarray(points)
+    if p.dtype != np.float32 or p.ndim != 2 or p.shape[1] != 4 or len(p) == 0:
+        raise FormatError(where, f"expected (P, 4) float32 x, y, z, U_wd with P >= 1, got {p.shape} {p.dtype}")
+    if not np.all(np.isfinite(p)):
+        raise FormatError(where, "not finite")
+    if not np.all((p[:, 3] >= 0) & (p[:, 3] <= 1)):
+        raise FormatError(where, "U_wd (column 3) must lie in [0, 1]")
+    return p
+
+
+def write_world_driven(scene_dir: Path | str, points: np.ndarray) -> Path:
+    path = world_driven_path(scene_dir)
+    check_world_driven(points, path)
+    with fileio.atomic_path(path) as tmp:
+        np.save(tmp, points)
+    return path
+
+
+def read_world_driven(scene_dir: Path | str) -> np.ndarray:
+    """(P, 4) float32: world x, y, z (metres) of the scene-model points and their U_wd in [0, 1]."""
+    path = world_driven_path(scene_dir)
+    return check_world_driven(_load_npy(path, "world-driven point map"), path)
+
+
+def _load_npy(path: Path, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise FormatError(path, f"{what} not found (run the dataset's uncertainty stage)")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise FormatError(path, f"unreadable {what}: {e}") from e
+
+
+# ------------------------------------------------------------------------ test starts
+
+
+def write_test_starts(scene_dir: Path | str, poses: list[PlanarPose], comments: list[str] = ()) -> Path:
+    """``test_starts.txt``: the comment lines (each prefixed '# '), then "x y yaw" per pose."""
+    path = SceneLayout(scene_dir).test_starts
+    if not poses:
+        raise FormatError(path, "no test start poses to write")
+    lines = [f"# {line}" for c in comments for line in c.splitlines()]
+    lines += [f"{p.x:.6f} {p.y:.6f} {p.yaw:.6f}" for p in poses]
+    fileio.write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def read_test_starts(scene_dir: Path | str) -> list[PlanarPose]:
+    """The stored test start poses of a scene (x, y in metres, yaw in radians)."""
+    path = SceneLayout(scene_dir).test_starts
+    if not path.is_file():
+        raise FormatError(path, "test starts not found (run the dataset's uncertainty stage)")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise FormatError(path, f"unreadable: {e}") from e
+    poses = []
+    for i, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        if len(parts) != 3:
+            raise FormatError(path, f"line {i}: expected 'x y yaw', got {s!r}")
+        try:
+            x, y, yaw = (float(v) for v in parts)
+            poses.append(PlanarPose(x, y, yaw))
+        except ValueError as e:
+            raise FormatError(path, f"line {i}: {e}") from e
+    if not poses:
+        raise FormatError(path, "no poses")
+    return poses
