@@ -136,10 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_export)
 
     from aclkit import qa  # these register their own sub-commands and options
+    from eval import cli as eval_cli
     from policy import relocalise_tool
 
     qa.add_parser(sub)
     relocalise_tool.add_parser(sub)
+    eval_cli.add_parser(sub)
 
     s = sub.add_parser("bench", help="run benchmarks; each writes benchmarks/results/<name>.json")
     s.add_argument("names", nargs="*", help="benchmark names (default: all)")

@@ -1,1 +1,14 @@
-"""Baselines, evaluation protocol and reports (no bpy)."""
+"""Baselines, evaluation protocol and reports (no bpy).
+
+Modules:
+
+* ``episodes``: the per-step episode record, its JSON-lines results files and the metrics (accuracy, #steps,
+  the accuracy-versus-step-limit curve);
+* ``baselines``: No-movement, Turn-around, Camera-descent (t+1, t+2), Scene-descent and Random as policies over
+  ``ActiveLocalization-v0``; ``planner``: the geodesic planner of Scene-descent;
+* ``markov``: Markov localisation and active Markov localisation on a discrete (x, y, yaw) belief;
+* ``learned``: an exported PPO policy (``policy.train.load_policy``) as a method; ``methods``: every method by name;
+* ``protocol``: seeded, parallel, resumable runs over the stored test starts;
+* ``variants``: the sparse-basis-stream variants of scenes; ``report``: HTML, Markdown, JSON and CSV;
+* ``cli``: ``make eval`` / ``aclkit eval``; ``oracle_scene``: a rule-made scene for the harness's own tests.
+"""

@@ -1,0 +1,162 @@
+"""``make eval`` / ``aclkit eval`` / ``python -m eval.cli``: run the protocol and write the report.
+
+    make eval DATA=data/mini METHODS=all OUT=reports/2025-01-01
+
+runs every method on every test scene of the dataset that has its
+uncertainty outputs, from its stored test starts, and writes
+``OUT/report.html``, ``OUT/report.md``, ``OUT/metrics.json`` and CSV files
+(``eval.report``). Reruns resume: finished results files are reused, and
+changing a setting recomputes only what it affects. ``--sparse`` also runs
+the named methods on the scenes' sparse variants (``eval.variants``; built
+once under ``--variants``, which takes the uncertainty stage's time again
+per scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from aclkit import fileio
+from aclkit.fileio import FormatError
+
+log = logging.getLogger("aclkit.eval")
+
+DEFAULT_SPARSE = "camera-descent-t1,camera-descent-t2,scene-descent,learned"  # the paper's sparse-data table
+
+
+def default_out() -> Path:
+    return Path("reports") / time.strftime("%Y-%m-%d")
+
+
+def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int | None = None,
+             sparse: str = "", variants: Path | None = None, frames: bool = True,
+             progress: bool = True) -> dict[str, Any]:
+    """The whole evaluation: run (or resume) every results file, then write the report. Returns run facts."""
+    from eval import methods as M
+    from eval.protocol import EvalConfig, dataset_test_scenes, plan_units, run_units
+    from eval.report import write_report
+    from eval.variants import sparse_variant
+
+    config = config or EvalConfig()
+    data, out = Path(data), Path(out)
+    scenes = dataset_test_scenes(data, max_scenes)
+    if not scenes:
+        raise FormatError(data, "no test scene with uncertainty outputs (run `make dataset` with the 'uncertainty' "
+                                "stage first)")
+    names = M.expand(methods)
+    if not names:
+        raise ValueError("no method to evaluate")
+    t0 = time.perf_counter()
+    results = out / "results"
+    units = plan_units({"dense": scenes}, names, config, results)
+    sparse_names = [n for n in M.expand(sparse) if n in names] if sparse else []
+    variant_s = 0.0
+    notes = []
+    split = list((fileio.read_yaml(data / "splits.yaml") or {}).get("test") or [])
+    skipped = [s for s in split if s not in {sid for sid, _ in scenes}]
+    if skipped and not max_scenes:
+        notes.append(f"{len(skipped)} of the {len(split)} test scenes of {data} have no uncertainty outputs yet and "
+                     f"are not in this report: {', '.join(skipped)}.")
+    if sparse_names:
+        root = Path(variants) if variants else Path("reports") / ".variants" / data.resolve().name
+        t1 = time.perf_counter()
+        sparse_scenes = []
+        for sid, d in scenes:
+            try:
+                sparse_scenes.append((sid, sparse_variant(d, root, workers=config.workers or None)))
+            except (FormatError, RuntimeError) as e:
+                log.warning("%s: no sparse variant (%s)", sid, e)
+                notes.append(f"{sid}: no sparse-stream variant ({e}).")
+        variant_s = time.perf_counter() - t1
+        if sparse_scenes:
+            units += plan_units({"sparse": sparse_scenes}, sparse_names, config, results,
+                                starts_from=dict(scenes))
+    facts = run_units(units, config, results, progress=progress)
+    facts.update({"variants_s": variant_s, "total_s": time.perf_counter() - t0, "data": str(data),
+                  "scenes": [s for s, _ in scenes], "methods": names, "sparse_methods": sparse_names,
+                  "config": _jsonable(dataclasses.asdict(config))})
+    fileio.write_json(out / "run.json", facts)
+    paths = write_report(out, frames=frames, notes=notes)
+    facts["report"] = {k: str(v) for k, v in paths.items()}
+    return facts
+
+
+def _jsonable(obj: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(obj, default=str))
+
+
+def add_arguments(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--data", default="data/mini", help="dataset folder (default: data/mini)")
+    s.add_argument("--methods", default="all",
+                   help="comma list of methods, or 'all' (default): no-movement, turn-around, camera-descent-t1, "
+                        "camera-descent-t2, scene-descent, random, markov, active-markov, learned:<name>")
+    s.add_argument("--out", default=None, help="report folder (default: reports/<date>)")
+    s.add_argument("--scenes", type=int, default=None, help="only the first N test scenes")
+    s.add_argument("--starts", type=int, default=None, help="only the first N stored test starts per scene")
+    s.add_argument("--workers", type=int, default=0, help="processes (default 0: one per core; 1: in this process)")
+    s.add_argument("--mode", choices=["cached", "live"], default="cached",
+                   help="perception: the scene's pose lattice (cached, default) or render + localise + ICP (live)")
+    s.add_argument("--max-steps", type=int, default=100, help="step limit (default 100, the paper's)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sparse", default="", help=f"methods also run on the sparse-stream variants ('default': "
+                                                f"{DEFAULT_SPARSE}; default: none)")
+    s.add_argument("--variants", default=None, help="where sparse variants are built (default: "
+                                                    "reports/.variants/<dataset>)")
+    s.add_argument("--no-frames", action="store_true", help="skip the first-person frame pictures")
+    s.add_argument("--report-only", action="store_true", help="only rewrite the report from OUT/results")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Run the evaluation protocol on a dataset's test split and write the report."""
+    from eval.protocol import EvalConfig
+    from eval.report import write_report
+
+    out = Path(args.out) if args.out else default_out()
+    try:
+        if args.report_only:
+            paths = write_report(out, frames=not args.no_frames)
+            print(f"report: {paths['html']}")
+            return 0
+        config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
+                            max_starts=args.starts)
+        sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
+        facts = evaluate(Path(args.data), args.methods, out, config, args.scenes, sparse,
+                         Path(args.variants) if args.variants else None, frames=not args.no_frames)
+    except (FormatError, ValueError) as e:
+        log.error("%s", e)
+        return 2
+    print(f"{facts['episodes_run']} episodes run ({facts['units_skipped']} results files reused) in "
+          f"{facts['wall_s']:.1f} s on {facts['workers']} worker(s)")
+    print(f"report: {facts['report']['html']}")
+    return 0
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register the ``eval`` sub-command on an argparse sub-parsers object."""
+    s = subparsers.add_parser("eval", help="run the baselines / learned policies on a dataset's test split and "
+                                           "write the report", description=cmd_eval.__doc__)
+    add_arguments(s)
+    s.set_defaults(func=cmd_eval)
+    return s
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.cli", description=__doc__.split("\n\n")[0])
+    add_arguments(ap)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return cmd_eval(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,508 @@
+"""The active-localisation environment, ``ActiveLocalization-v0`` (gymnasium).
+
+An episode: the agent's camera starts somewhere on the traversable area of a
+dataset scene (one of ``scenes``, drawn per episode) and moves with three noisy
+actions (``policy.motion``) until the stop rule fires -- the camera uncertainty
+of the current estimate is within ``stop_cm`` / ``stop_deg`` -- or the step limit.
+
+Each step, at the true pose:
+
+* ``mode="live"``: render the instant RGB-D frame (``scene_renderer``),
+  localise it (the scene's adapted ``Relocaliser`` with ``FAST_QUERY``
+  settings; up to 4 hypotheses), compute the camera uncertainty of hypothesis 0
+  (``CameraUncertaintyEstimator``: coloured ICP against the scene model) and
+  the observation (``policy.observations``).
+* ``mode="cached"``: the same, with the relocaliser and ICP replaced by the
+  scene's pose lattice (``<scene>/uncertainty/lattice.npz``, written by the
+  uncertainty stage): the true pose snaps to the nearest lattice node and
+  heading, whose stored hypotheses and camera uncertainty are used. The lattice
+  estimate's error is carried over to the true pose: estimate = H_lattice @
+  (T_lattice^-1 @ T_true), i.e. the small offset between the true and the
+  lattice pose is applied in the estimate's frame. A wrong estimate (the twin
+  of a repeated room) therefore moves with the agent as a wrong estimate does,
+  and the rotation error is kept exactly. The frame points for the
+  world-driven hits still come from a small depth render at the true pose
+  (80 x 60 by default, ~1-2 ms).
+
+Reward (training only; ground truth): ``slack_reward`` (-0.1) every step plus
+``exploration_reward`` / v (0.1 / v), v = visits of the ``visit_cell_m``
+(40 cm) cell the agent is in, counted from the episode's start; optionally (not
+the paper's: 0 by default) ``success_reward`` when the stop rule fires on a
+truly correct estimate and ``-false_stop_penalty`` when it fires on a wrong one. The info dict
+of every step has the estimate (None when there is none), its true error and
+success at ``success_cm`` / ``success_deg``; the last step's is the episode's
+result. History (maps, hits, visits) is reset every episode; every random draw
+(start, scene, motion noise, RANSAC) comes from the env's seeded generator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from aclkit import fileio
+from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, pose_error, world_from_cam_planar)
+from aclkit.fileio import FormatError
+from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
+from policy.motion import ACTION_NAMES, MotionConfig, execute
+from policy.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
+                                 observation_space)
+
+MODES = ("live", "cached")
+STARTS = ("uniform", "hard", "mixed", "test")
+ICP_CONFIGS = ("default", "paper")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every setting of the environment, defaults in one place. Metres, degrees, steps."""
+
+    mode: str = "cached"  # "live" (render + localise + ICP) or "cached" (the scene's pose lattice)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    max_steps: int = 100  # the evaluation limit of the paper (its code trained with 200)
+    stop_cm: float = 5.0  # lambda_cu: stop when the camera uncertainty is below both
+    stop_deg: float = 5.0
+    success_cm: float = 5.0  # success of the final estimate against the truth
+    success_deg: float = 5.0
+    slack_reward: float = -0.1
+    exploration_reward: float = 0.1  # 0 switches it off (the ablation "without R_e")
+    # Not in the paper (both 0 there): a terminal reward when the stop rule fires and the estimate truly is
+    # within success_cm / success_deg, and a penalty when it fires on a wrong estimate. The paper's reward
+    # only counts steps, so it pays as well for stopping on a false positive of the ICP check.
+    success_reward: float = 0.0
+    false_stop_penalty: float = 0.0
+    visit_cell_m: float = 0.4  # occupancy cells of the visit counts (the original code's 40 cm)
+    start: str = "mixed"  # uniform | hard | mixed (hard with probability hard_start_fraction) | test
+    hard_start_fraction: float = 0.5
+    hard_start_distance_m: float = 1.0  # a hard start is this far from every position with U_cd <= hard_start_ucd
+    hard_start_ucd: float = 0.5
+    start_retries: int = 20  # a drawn start where the stop rule already fires is drawn again
+    icp: str = "default"  # live mode: policy.camera_uncertainty DEFAULT_ICP or PAPER_ICP
+    # Live mode: numba threads per relocaliser query (None: all cores). One by default: the environment runs
+    # beside the learner or other workers, and a query's ~25 short parallel kernels each wait for their
+    # slowest thread (on a busy 2-core machine: 130 ms with 1 thread against 500 ms with 2).
+    relocaliser_threads: int | None = 1
+    # Dr.Jit (renderer) threads of the process; 0 leaves its default (all cores). One thread is faster for
+    # the small frames of the cached mode: a pool's threads go to sleep between steps, and waking them on a
+    # busy machine costs more than the whole 80 x 60 frame.
+    render_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"EnvConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.start not in STARTS:
+            raise ValueError(f"EnvConfig.start must be one of {STARTS}, got {self.start!r}")
+        if self.icp not in ICP_CONFIGS:
+            raise ValueError(f"EnvConfig.icp must be one of {ICP_CONFIGS}, got {self.icp!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"EnvConfig.max_steps must be >= 1, got {self.max_steps}")
+        for name in ("stop_cm", "stop_deg", "success_cm", "success_deg", "visit_cell_m", "hard_start_distance_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EnvConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 <= self.hard_start_fraction <= 1.0:
+            raise ValueError(f"EnvConfig.hard_start_fraction must lie in [0, 1], got {self.hard_start_fraction}")
+        for name in ("exploration_reward", "success_reward", "false_stop_penalty"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"EnvConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.start_retries < 0:
+            raise ValueError(f"EnvConfig.start_retries must be >= 0, got {self.start_retries}")
+        if self.render_threads < 0:
+            raise ValueError(f"EnvConfig.render_threads must be >= 0, got {self.render_threads}")
+
+
+def with_overrides(config: EnvConfig, overrides: dict[str, Any]) -> EnvConfig:
+    """``config`` with fields replaced by name: EnvConfig's own, or those of its observation / motion parts."""
+    top, obs, mot = {}, {}, {}
+    obs_names = {f.name for f in dataclasses.fields(ObservationConfig)}
+    mot_names = {f.name for f in dataclasses.fields(MotionConfig)}
+    top_names = {f.name for f in dataclasses.fields(EnvConfig)}
+    for k, v in overrides.items():
+        if k in top_names:
+            top[k] = v
+        elif k in obs_names:
+            obs[k] = v
+        elif k in mot_names:
+            mot[k] = v
+        else:
+            raise TypeError(f"unknown environment setting {k!r}; known: {sorted(top_names | obs_names | mot_names)}")
+    if obs:
+        top["observation"] = dataclasses.replace(top.get("observation", config.observation), **obs)
+    if mot:
+        top["motion"] = dataclasses.replace(top.get("motion", config.motion), **mot)
+    return dataclasses.replace(config, **top)
+
+
+# ------------------------------------------------------------------ scene assets
+# Loaded once per process and shared by every environment in it (a vector of
+# in-process environments over the same scenes holds one copy).
+
+
+@dataclass
+class SceneData:
+    """What every mode needs of one scene folder."""
+
+    root: Path
+    scene_id: str
+    intr: Intrinsics  # of the dense basis stream: the instant frames' intrinsics
+    tmap: TraversableMap  # where the agent can be (collisions, starts)
+    u_cd: np.ndarray  # (H, W) float32 on the grid of ``ucd_grid``, -1 off the traversable area
+    ucd_grid: TraversableMap
+    world_driven: np.ndarray  # (P, 4) x, y, z, U_wd
+    free_xy: np.ndarray  # (F, 2) centres of the free cells of tmap
+    hard_xy: np.ndarray  # (G, 2) the free cells far from every localisable position (may be empty)
+
+
+def _need(path: Path, what: str) -> Path:
+    if not path.exists():
+        raise FormatError(path, f"{what} not found (run `make dataset`: the scene needs its "
+                                f"'model', 'relocaliser' and 'uncertainty' stages)")
+    return path
+
+
+@functools.lru_cache(maxsize=None)
+def scene_data(root: str, hard_distance_m: float, hard_ucd: float) -> SceneData:
+    from scipy.ndimage import distance_transform_edt
+
+    from aclkit.uncertainty_format import read_camera_driven, read_world_driven
+
+    layout = SceneLayout(root)
+    plan = fileio.read_json(_need(layout.scan_plan, "scan plan"))
+    try:
+        stream = plan["stream"]
+    except (KeyError, TypeError) as e:
+        raise FormatError(layout.scan_plan, "missing field 'stream'") from e
+    intr = read_intrinsics(_need(layout.stream(stream) / "intrinsics.yaml", "basis stream intrinsics"))
+    tmap = read_traversable_map(_need(layout.traversable_map, "traversable map"))
+    _need(layout.uncertainty, "uncertainty folder")
+    u_cd, grid = read_camera_driven(layout.root)
+    world = read_world_driven(layout.root)
+    rows, cols = np.nonzero(tmap.free)
+    if not len(rows):
+        raise FormatError(layout.traversable_map, "no free cell: the agent has nowhere to stand")
+    free_xy = tmap.cell_to_world(np.stack([rows, cols], 1))
+    # Hard starts: on the U_cd grid, free cells at least hard_distance_m from every cell with U_cd <= hard_ucd.
+    easy = (u_cd >= 0) & (u_cd <= hard_ucd)
+    if easy.any():
+        dist = distance_transform_edt(~easy) * grid.resolution
+        hr, hc = np.nonzero((u_cd >= 0) & (dist >= hard_distance_m))
+        hard_xy = grid.cell_to_world(np.stack([hr, hc], 1))
+        hard_xy = hard_xy[tmap.is_free(hard_xy)] if len(hard_xy) else hard_xy
+    else:  # nothing localisable: every start is hard
+        hard_xy = free_xy
+    return SceneData(layout.root, layout.root.name, intr, tmap, u_cd.astype(np.float32), grid,
+                     np.asarray(world, np.float32), free_xy, hard_xy.reshape(-1, 2))
+
+
+@functools.lru_cache(maxsize=None)
+def scene_maps(root: str, obs: ObservationConfig, hard_distance_m: float, hard_ucd: float) -> SceneMaps:
+    d = scene_data(root, hard_distance_m, hard_ucd)
+    return SceneMaps(d.u_cd, d.ucd_grid, d.world_driven, obs)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_lattice(root: str):
+    from aclkit.uncertainty_format import read_lattice
+
+    return read_lattice(Path(root))
+
+
+@functools.lru_cache(maxsize=None)
+def scene_test_starts(root: str) -> tuple[PlanarPose, ...]:
+    from aclkit.uncertainty_format import read_test_starts
+
+    return tuple(read_test_starts(Path(root)))
+
+
+@functools.lru_cache(maxsize=None)
+def fast_renderer(root: str, intr: Intrinsics):
+    from policy.renderer import scene_renderer
+
+    return scene_renderer(root, intr)
+
+
+def set_render_threads(n: int) -> None:
+    """Dr.Jit's thread count for this process (0: leave it)."""
+    if n:
+        from aclkit.runtime import import_mitsuba
+
+        import_mitsuba()
+        import drjit as dr
+
+        if dr.thread_count() != n:
+            dr.set_thread_count(n)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_relocaliser(root: str, threads: int | None):
+    from policy.relocaliser import FAST_QUERY, Relocaliser
+
+    reloc = Relocaliser.load(_need(SceneLayout(root).relocaliser, "adapted relocaliser"))
+    # The query settings the uncertainty stage used for the lattice, so both modes localise alike.
+    return reloc.with_query_settings(dataclasses.replace(FAST_QUERY, num_threads=threads))
+
+
+@functools.lru_cache(maxsize=None)
+def scene_uncertainty_estimator(root: str, intr: Intrinsics, icp: str):
+    from policy import camera_uncertainty as cu
+
+    return cu.CameraUncertaintyEstimator(root, intr, cu.PAPER_ICP if icp == "paper" else cu.DEFAULT_ICP)
+
+
+# ------------------------------------------------------------------- perception
+
+
+@dataclass
+class Perception:
+    """What the agent gets from one frame at the true pose."""
+
+    hypotheses: list[np.ndarray]  # up to 4 (4, 4) world_from_cam, best first; [] = no estimate
+    cu_deg: float
+    cu_cm: float
+    points_cam: np.ndarray  # (M, 3) camera-frame points for the world-driven hits
+    color: np.ndarray | None = None  # the frame's colour (live: full size; cached: the small hit frame)
+    lattice_index: tuple[int, int] | None = None
+
+    @property
+    def estimate(self) -> np.ndarray | None:
+        return self.hypotheses[0] if self.hypotheses else None
+
+
+def perceive_live(data: SceneData, config: EnvConfig, true_pose: np.ndarray, rng: np.random.Generator) -> Perception:
+    frame = fast_renderer(str(data.root), data.intr).render(true_pose)
+    reloc = scene_relocaliser(str(data.root), config.relocaliser_threads)
+    hyps = [np.asarray(h.world_from_cam, np.float64) for h in reloc.localise(frame.color, frame.depth, data.intr, rng)]
+    estimator = scene_uncertainty_estimator(str(data.root), data.intr, config.icp)
+    cu = estimator(frame.color, frame.depth, hyps[0] if hyps else None)
+    pts = frame_points(frame.depth, data.intr, config.observation.hit_frame_width)
+    return Perception(hyps, float(cu.rotation_deg), float(cu.translation_cm), pts, frame.color)
+
+
+def hit_intrinsics(intr: Intrinsics, width: int) -> Intrinsics:
+    """The small frame rendered for the world-driven hits in cached mode."""
+    return intr.scaled(min(1.0, width / intr.width))
+
+
+def lattice_pose(lattice, node: int, heading: int) -> np.ndarray:
+    x, y = lattice.positions[node]
+    return world_from_cam_planar(PlanarPose(float(x), float(y), float(lattice.headings[heading])))
+
+
+def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose) -> Perception:
+    lattice = scene_lattice(str(data.root))
+    true_pose = world_from_cam_planar(pose)
+    node, heading = lattice.nearest(pose.x, pose.y, pose.yaw)
+    n = int(lattice.n_hypotheses[node, heading])
+    # Carry the lattice estimate's error over to the true pose (module docstring).
+    offset = invert_pose(lattice_pose(lattice, node, heading)) @ true_pose
+    hyps = [np.asarray(lattice.hypotheses[node, heading, j], np.float64) @ offset for j in range(n)]
+    hyps = [h for h in hyps if np.all(np.isfinite(h))]
+    if hyps:
+        cu_deg, cu_cm = float(lattice.cu_deg[node, heading]), float(lattice.cu_cm[node, heading])
+    else:
+        cu_deg = cu_cm = CU_MAX
+    small = hit_intrinsics(data.intr, config.observation.hit_frame_width)
+    frame = fast_renderer(str(data.root), small).render(true_pose)
+    pts = frame_points(frame.depth, small, config.observation.hit_frame_width)
+    return Perception(hyps, cu_deg, cu_cm, pts, frame.color, (int(node), int(heading)))
+
+
+# -------------------------------------------------------------------- the env
+
+
+class ActiveLocalizationEnv(gym.Env):
+    """Active camera localisation over dataset scenes; see the module docstring.
+
+    ``scenes``: scene folders (each with ``model/``, ``relocaliser/`` and
+    ``uncertainty/``). ``config``: an ``EnvConfig``; keyword ``overrides`` replace
+    its fields by name, including those of its observation and motion parts
+    (``map_size=256``, ``sigma_yaw_deg=0``). ``reset(options=...)`` takes
+    ``scene`` (index or scene id) and ``start`` ((x, y, yaw) or a PlanarPose).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, scenes: Sequence[str | Path] | str | Path, config: EnvConfig | None = None,
+                 render_mode: str | None = None, **overrides: Any):
+        if isinstance(scenes, (str, Path)):
+            scenes = [scenes]
+        if not scenes:
+            raise ValueError("ActiveLocalizationEnv needs at least one scene folder")
+        self.config = with_overrides(config or EnvConfig(), overrides)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.scene_dirs = [str(Path(s).resolve()) for s in scenes]
+        for s in self.scene_dirs:
+            if not Path(s).is_dir():
+                raise FormatError(s, "scene folder not found")
+        c = self.config
+        # Load every scene now: a bad folder fails at construction, not in the middle of training.
+        self._data = [scene_data(s, c.hard_start_distance_m, c.hard_start_ucd) for s in self.scene_dirs]
+        for d in self._data:
+            scene_maps(str(d.root), c.observation, c.hard_start_distance_m, c.hard_start_ucd)
+            if c.mode == "cached":
+                scene_lattice(str(d.root))
+            if c.start == "test" and not scene_test_starts(str(d.root)):
+                raise FormatError(SceneLayout(d.root).test_starts, "no test starts")
+        set_render_threads(c.render_threads)
+        self.observation_space = observation_space(c.observation)
+        self.action_space = spaces.Discrete(len(ACTION_NAMES))
+        self._observer = Observer(c.observation)
+        self._scene: SceneData | None = None
+        self._pose: PlanarPose | None = None
+        self._perception: Perception | None = None
+        self._steps = 0
+        self._visits: dict[tuple[int, int], int] = {}
+        self._perception_rng = np.random.default_rng(0)  # replaced at every reset
+
+    # ------------------------------------------------------------------ helpers
+
+    def _perceive(self, pose: PlanarPose) -> Perception:
+        assert self._scene is not None
+        if self.config.mode == "live":
+            return perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+        return perceive_cached(self._scene, self.config, pose)
+
+    def _confident(self, p: Perception) -> bool:
+        return p.estimate is not None and p.cu_deg < self.config.stop_deg and p.cu_cm < self.config.stop_cm
+
+    def _visit(self, pose: PlanarPose) -> int:
+        cell = (math.floor(pose.x / self.config.visit_cell_m), math.floor(pose.y / self.config.visit_cell_m))
+        self._visits[cell] = self._visits.get(cell, 0) + 1
+        return self._visits[cell]
+
+    def _draw_start(self, data: SceneData) -> PlanarPose:
+        c, rng = self.config, self.np_random
+        if c.start == "test":
+            starts = scene_test_starts(str(data.root))
+            return starts[int(rng.integers(len(starts)))]
+        hard = c.start == "hard" or (c.start == "mixed" and rng.random() < c.hard_start_fraction)
+        cells = data.hard_xy if hard and len(data.hard_xy) else data.free_xy
+        while True:  # jitter within the cell; stay on free space (a cell centre is free, so this ends)
+            xy = cells[int(rng.integers(len(cells)))] + (rng.random(2) - 0.5) * data.tmap.resolution
+            yaw = float(rng.uniform(0.0, 2.0 * math.pi))
+            if data.tmap.is_free(xy[None])[0]:
+                return PlanarPose(float(xy[0]), float(xy[1]), yaw)
+
+    def _info(self, collided: bool) -> dict[str, Any]:
+        p, pose, c = self._perception, self._pose, self.config
+        assert p is not None and pose is not None and self._scene is not None
+        truth = world_from_cam_planar(pose)
+        est = p.estimate
+        err_deg, err_cm = pose_error(est, truth) if est is not None else (math.inf, math.inf)
+        info = {
+            "scene": self._scene.scene_id,
+            "step": self._steps,
+            "pose": np.array([pose.x, pose.y, pose.yaw]),
+            "estimate": None if est is None else est.copy(),
+            "n_hypotheses": len(p.hypotheses),
+            "error_deg": float(err_deg),
+            "error_cm": float(err_cm),
+            "success": bool(err_deg < c.success_deg and err_cm < c.success_cm),
+            "cu_deg": p.cu_deg,
+            "cu_cm": p.cu_cm,
+            "confident": self._confident(p),
+            "collided": collided,
+        }
+        if p.lattice_index is not None:
+            info["lattice_index"] = p.lattice_index
+        return info
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        p = self._perception
+        assert p is not None
+        return self._observer.observe(p.estimate, p.points_cam, p.cu_deg, p.cu_cm)
+
+    def scene_maps(self) -> SceneMaps:
+        """The static maps of the current episode's scene (window, U_cd, points)."""
+        if self._scene is None:
+            raise RuntimeError("scene_maps before reset")
+        return scene_maps(str(self._scene.root), self.config.observation, self.config.hard_start_distance_m,
+                          self.config.hard_start_ucd)
+
+    # ---------------------------------------------------------------- gym API
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        # RANSAC draws from a child generator: the motion noise then follows the same sequence in the live
+        # and the cached mode, so the same actions from the same start give the same true trajectory.
+        self._perception_rng = np.random.default_rng(int(self.np_random.integers(2 ** 63)))
+        options = dict(options or {})
+        unknown = set(options) - {"scene", "start"}
+        if unknown:
+            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: scene, start")
+        scene = options.get("scene")
+        if scene is None:
+            index = int(self.np_random.integers(len(self._data)))
+        elif isinstance(scene, (int, np.integer)):
+            index = int(scene)
+        else:
+            ids = [d.scene_id for d in self._data]
+            if scene not in ids and str(Path(scene).resolve()) not in self.scene_dirs:
+                raise ValueError(f"reset options: scene {scene!r} is not one of {ids}")
+            index = ids.index(scene) if scene in ids else self.scene_dirs.index(str(Path(scene).resolve()))
+        self._scene = data = self._data[index]
+        self._observer.reset(scene_maps(str(data.root), self.config.observation, self.config.hard_start_distance_m,
+                                        self.config.hard_start_ucd))
+        start = options.get("start")
+        if start is not None:
+            pose = start if isinstance(start, PlanarPose) else PlanarPose(*(float(v) for v in start))
+            if not data.tmap.is_free(np.array([[pose.x, pose.y]]))[0]:
+                raise ValueError(f"reset options: start {pose} is not on a free cell of {data.scene_id}")
+            perception = self._perceive(pose)
+        else:
+            for _ in range(self.config.start_retries + 1):
+                pose = self._draw_start(data)
+                perception = self._perceive(pose)
+                if not self._confident(perception):
+                    break
+        self._pose, self._perception = pose, perception
+        self._steps = 0
+        self._visits = {}
+        self._visit(pose)
+        return self._observe(), self._info(collided=False)
+
+    def step(self, action):
+        if self._pose is None:
+            raise RuntimeError("step before reset")
+        c = self.config
+        action = int(action)
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be 0, 1 or 2 ({', '.join(ACTION_NAMES)}), got {action}")
+        assert self._scene is not None
+        self._pose, collided = execute(self._pose, action, self._scene.tmap, c.motion, self.np_random)
+        self._steps += 1
+        self._perception = self._perceive(self._pose)
+        visits = self._visit(self._pose)
+        reward = c.slack_reward + (c.exploration_reward / visits if c.exploration_reward else 0.0)
+        terminated = self._confident(self._perception)
+        truncated = not terminated and self._steps >= c.max_steps
+        info = self._info(collided)
+        if terminated:
+            reward += c.success_reward if info["success"] else -c.false_stop_penalty
+        return self._observe(), float(reward), terminated, truncated, info
+
+    def render(self):
+        """rgb_array: the top view (U_cd grey, off-map black, truth red, estimate green), 4x upscaled."""
+        if self.render_mode is None or self._scene is None:
+            return None
+        maps = scene_maps(str(self._scene.root), self.config.observation, self.config.hard_start_distance_m,
+                          self.config.hard_start_ucd)
+        grey = np.where(maps.traversable, 255 - 200 * np.clip(maps.u_cd, 0, 1), 0).astype(np.uint8)
+        img = np.repeat(grey[..., None], 3, axis=-1)
+        assert self._pose is not None and self._perception is not None
+        r, col = maps.window.world_to_cell(np.array([[self._pose.x, self._pose.y]]))[0]
+        img[r, col] = (255, 0, 0)
+        if self._perception.estimate is not None:
+            r, col = maps.window.world_to_cell(self._perception.estimate[None, :2, 3])[0]
+            img[r, col] = (0, 200, 0)
+        return np.kron(img, np.ones((4, 4, 1), np.uint8))

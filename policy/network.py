@@ -1,0 +1,132 @@
+"""The policy network of the paper's supplement, as a Stable-Baselines3 features extractor.
+
+* Camera-driven map (3, S, S): 6 conv layers 32-64-128-128-256-256, 3x3,
+  each followed by normalisation, ReLU and a 2x2 max-pool; a linear layer to 64.
+* World-driven points (P, 6): PointNet, a shared MLP 64-128-64 and a max-pool
+  over the points to 64.
+* The camera uncertainty (deg / 100, cm / 100) and the has-estimate flag: a
+  small linear branch (the original code's 2 -> 64 -> 64 branch, narrower).
+* Concatenated, then SB3's actor and critic MLPs 64-16 and the 3 action
+  logits (``net_arch``): the supplement's MLP 64-16-3.
+
+Normalisation is GroupNorm, not BatchNorm: SB3 collects rollouts with the
+network in eval mode and updates it in train mode, and BatchNorm would change
+the log-probabilities between the two (``shared/reference/toolchain.md``).
+The map arrives as uint8 (``policy.observations.encode_map``) and is decoded
+here, so the policy must be built with ``normalize_images=False``
+(``policy_kwargs`` does that).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from policy.observations import CU_KEY, CU_MAX, MAP_KEY, POINTS_KEY, VALID_KEY
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Layer sizes; defaults are the paper's supplement."""
+
+    cnn_channels: tuple[int, ...] = (32, 64, 128, 128, 256, 256)
+    map_features: int = 64
+    point_mlp: tuple[int, ...] = (64, 128, 64)
+    cu_features: int = 16  # camera-uncertainty branch width (0: feed the 3 numbers as they are)
+    head: tuple[int, ...] = (64, 16)  # actor and critic MLPs before the 3 logits / the value
+    norm_groups: int = 8  # GroupNorm groups (at most the channel count)
+    share_features_extractor: bool = True  # False: separate extractors for actor and critic (the original)
+
+    def __post_init__(self) -> None:
+        for name in ("cnn_channels", "point_mlp", "head"):
+            v = tuple(int(x) for x in getattr(self, name))  # YAML gives lists
+            if not v or min(v) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be a non-empty list of positive sizes, got {v}")
+            object.__setattr__(self, name, v)
+        if self.map_features < 1 or self.cu_features < 0 or self.norm_groups < 1:
+            raise ValueError("NetworkConfig: map_features and norm_groups must be >= 1, cu_features >= 0")
+
+
+def decode_map_tensor(x: torch.Tensor) -> torch.Tensor:
+    """Raw uint8 map values as floats -> -1 off the traversable area, else [0, 1]."""
+    return torch.where(x < 0.5, torch.full_like(x, -1.0), (x - 1.0) / 254.0)
+
+
+class MapCNN(nn.Module):
+    def __init__(self, map_size: int, channels: tuple[int, ...], out_features: int, groups: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = 3
+        for c in channels:
+            layers += [nn.Conv2d(cin, c, 3, padding=1), nn.GroupNorm(min(groups, c), c), nn.ReLU(),
+                       nn.MaxPool2d(2)]
+            cin = c
+        side = map_size // 2 ** len(channels)
+        if side < 1:
+            raise ValueError(f"a {map_size} map is too small for {len(channels)} 2x2 poolings")
+        self.conv = nn.Sequential(*layers)
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(cin * side * side, out_features), nn.ReLU())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.conv(x))
+
+
+class PointNet(nn.Module):
+    def __init__(self, in_channels: int, mlp: tuple[int, ...]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = in_channels
+        for c in mlp:
+            layers += [nn.Conv1d(cin, c, 1), nn.ReLU()]
+            cin = c
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, P, C) -> (B, mlp[-1]), max over the points."""
+        return self.mlp(points.transpose(1, 2)).amax(dim=2)
+
+
+class ACLFeatures(BaseFeaturesExtractor):
+    """Features of an ``ActiveLocalization-v0`` observation (any subset of its maps)."""
+
+    def __init__(self, observation_space: spaces.Dict, cnn_channels=(32, 64, 128, 128, 256, 256),
+                 map_features: int = 64, point_mlp=(64, 128, 64), cu_features: int = 16, norm_groups: int = 8):
+        has_map, has_points = MAP_KEY in observation_space.spaces, POINTS_KEY in observation_space.spaces
+        dim = (map_features if has_map else 0) + (point_mlp[-1] if has_points else 0) + (cu_features or 3)
+        super().__init__(observation_space, features_dim=dim)
+        self.cnn = None
+        if has_map:
+            shape = observation_space[MAP_KEY].shape
+            if shape[0] != 3 or shape[1] != shape[2]:
+                raise ValueError(f"camera map must be (3, S, S), got {shape}")
+            self.cnn = MapCNN(shape[1], tuple(cnn_channels), map_features, norm_groups)
+        self.pointnet = PointNet(observation_space[POINTS_KEY].shape[1], tuple(point_mlp)) if has_points else None
+        self.cu = nn.Sequential(nn.Linear(3, cu_features), nn.ReLU()) if cu_features else nn.Identity()
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        parts = []
+        if self.cnn is not None:
+            parts.append(self.cnn(decode_map_tensor(obs[MAP_KEY].float())))
+        if self.pointnet is not None:
+            parts.append(self.pointnet(obs[POINTS_KEY].float()))
+        cu = torch.cat([obs[CU_KEY].float() / CU_MAX, obs[VALID_KEY].float()], dim=1)
+        parts.append(self.cu(cu))
+        return torch.cat(parts, dim=1)
+
+
+def policy_kwargs(config: NetworkConfig) -> dict:
+    """``policy_kwargs`` for SB3's ``MultiInputPolicy`` building this network."""
+    return {
+        "features_extractor_class": ACLFeatures,
+        "features_extractor_kwargs": {"cnn_channels": config.cnn_channels, "map_features": config.map_features,
+                                      "point_mlp": config.point_mlp, "cu_features": config.cu_features,
+                                      "norm_groups": config.norm_groups},
+        "net_arch": {"pi": list(config.head), "vf": list(config.head)},
+        "activation_fn": nn.ReLU,
+        "normalize_images": False,  # the extractor decodes the uint8 map itself
+        "share_features_extractor": config.share_features_extractor,
+    }

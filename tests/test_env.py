@@ -1,0 +1,335 @@
+"""ActiveLocalization-v0: the API checker, rewards and termination, collisions, noise, determinism, history.
+
+Cached-mode tests run on the toy scene (``policy.toy_scene``: the relocaliser's
+answers are hand-written, so every expected number is known). The live-mode
+tests run on the synthetic box room with its real adapted relocaliser and the
+coloured-ICP camera uncertainty.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import policy
+from aclkit import fileio
+from aclkit import uncertainty_format as uf
+from aclkit.conventions import PlanarPose
+from aclkit.fileio import FormatError
+from aclkit.scene_format import SceneLayout, TraversableMap
+from policy.env import ActiveLocalizationEnv, EnvConfig
+from policy.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, execute, intended_pose, path_is_free
+from policy.observations import CU_KEY, MAP_KEY, POINTS_KEY, VALID_KEY, decode_map
+from policy.toy_scene import ToyScene, write_toy_scene
+
+NO_NOISE = dict(sigma_position_m=0.0, sigma_yaw_deg=0.0)
+HEADING = 2 * math.pi / 12  # the toy lattice's heading spacing, one 30-degree turn
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return write_toy_scene(tmp_path_factory.mktemp("toy") / "toy-room", ToyScene(no_estimate_headings=(6,)))
+
+
+@pytest.fixture(scope="module")
+def live_scene(tmp_path_factory):
+    """The synthetic box room with hand-made U_cd / U_wd files (the live mode needs no lattice)."""
+    from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+
+    # A sparse basis stream (48 frames) keeps the fixture fast; these tests check the live mode's plumbing
+    # and determinism, not how well it localises. (At 160 x 120 a FAST_QUERY frame has too few keypoints
+    # for a RANSAC batch: never an estimate.)
+    room = SyntheticRoom(scan_spacing_m=1.5, scan_headings=6)
+    layout = write_synthetic_scene(tmp_path_factory.mktemp("live") / "synth-room", room)
+    from aclkit.scene_format import read_traversable_map
+
+    tmap = read_traversable_map(layout.traversable_map)
+    xy = tmap.cell_to_world(np.argwhere(np.ones(tmap.shape, bool)))
+    u = np.where(xy[:, 0] < 3.0, 0.2, 0.9).reshape(tmap.shape).astype(np.float32)
+    uf.write_camera_driven(layout.root, np.where(tmap.free, u, -1.0).astype(np.float32))
+    verts, _, _ = fileio.read_mesh_ply(layout.mesh)
+    pick = np.random.default_rng(0).choice(len(verts), 4096, replace=False)
+    pts = verts[pick]
+    uf.write_world_driven(layout.root, np.column_stack([pts, np.where(pts[:, 0] < 3.0, 0.1, 0.9)]).astype(np.float32))
+    return layout
+
+
+def make(scene, **kw):
+    return ActiveLocalizationEnv([scene.root], **kw)
+
+
+# ------------------------------------------------------------------- registration
+
+
+def test_registered_on_import_and_made_with_overrides(toy):
+    assert policy.ENV_ID in gym.registry
+    env = gym.make(policy.ENV_ID, scenes=[str(toy.root)], map_size=128, n_points=256, sigma_yaw_deg=0.0, max_steps=7)
+    c = env.unwrapped.config
+    assert c.observation.map_size == 128 and c.observation.n_points == 256
+    assert c.motion.sigma_yaw_deg == 0.0 and c.max_steps == 7
+    obs, info = env.reset(seed=0)
+    assert obs[MAP_KEY].shape == (3, 128, 128) and obs[MAP_KEY].dtype == np.uint8
+    assert obs[POINTS_KEY].shape == (256, 6) and obs[POINTS_KEY].dtype == np.float16
+    assert obs in env.observation_space
+    with pytest.raises(TypeError, match="unknown environment setting"):
+        make(toy, map_sise=64)
+
+
+def test_env_checker_passes_in_cached_mode(toy):
+    check_env(gym.make(policy.ENV_ID, scenes=[str(toy.root)]).unwrapped)  # made: the checker tries render modes
+
+
+def test_env_checker_passes_in_live_mode(live_scene):
+    check_env(ActiveLocalizationEnv([live_scene.root], mode="live", n_points=512), skip_render_check=True)
+
+
+# ------------------------------------------------------------ rewards, termination
+
+
+def test_scripted_episode_rewards_and_stop_rule(toy):
+    """Start two headings right of the confident heading 0: two left turns end it, with known rewards."""
+    env = make(toy, **NO_NOISE)
+    obs, info = env.reset(seed=0, options={"start": (2.0, 1.5, -2 * HEADING)})
+    assert not info["confident"] and not info["success"]
+    assert info["error_cm"] == pytest.approx(30.0, abs=1e-3)  # the toy's wrong estimate, carried to the true pose
+    obs, r1, term, trunc, info = env.step(TURN_LEFT)
+    assert (term, trunc) == (False, False) and r1 == pytest.approx(-0.1 + 0.1 / 2)  # same cell, visit 2
+    obs, r2, term, trunc, info = env.step(TURN_LEFT)
+    assert term and not trunc and r2 == pytest.approx(-0.1 + 0.1 / 3)
+    assert info["confident"] and info["success"] and info["step"] == 2
+    assert info["error_cm"] < 1e-3 and info["error_deg"] < 1e-3
+    np.testing.assert_allclose(info["estimate"][:3, 3], [2.0, 1.5, 1.0], atol=1e-4)
+    assert obs[CU_KEY].tolist() == [1.0, 1.0]
+
+
+def test_exploration_reward_pays_for_new_cells_only(toy):
+    env = make(toy, **NO_NOISE)
+    env.reset(seed=0, options={"start": (1.3, 1.5, -math.pi / 2)})  # yaw -90 deg looks along +x
+    rewards = [env.step(FORWARD)[1] for _ in range(4)]  # 20 cm steps across 40 cm cells
+    assert rewards[0] == pytest.approx(-0.1 + 0.1 / 2)  # x 1.5: still in the start cell [1.2, 1.6)
+    assert rewards[1] == pytest.approx(0.0)  # x 1.7: a new cell, visit 1
+    assert rewards[2] == pytest.approx(-0.05)
+    assert rewards[3] == pytest.approx(0.0)
+    env = make(toy, exploration_reward=0.0, **NO_NOISE)
+    env.reset(seed=0, options={"start": (1.3, 1.5, -math.pi / 2)})
+    assert [env.step(FORWARD)[1] for _ in range(3)] == pytest.approx([-0.1] * 3)
+
+
+def test_step_limit_truncates(toy):
+    env = make(toy, max_steps=3, **NO_NOISE)
+    env.reset(seed=0, options={"start": (2.0, 1.5, math.pi)})
+    outs = [env.step(TURN_LEFT) for _ in range(3)]  # headings 7, 8, 9: never confident
+    assert [o[2] for o in outs] == [False] * 3
+    assert [o[3] for o in outs] == [False, False, True]
+    assert not outs[-1][4]["success"]
+
+
+def test_collision_leaves_the_agent_in_place_and_goes_on(toy):
+    env = make(toy, **NO_NOISE)
+    start = (3.5, 1.5, -math.pi / 2)  # looks along +x; free up to x < 3.6
+    env.reset(seed=0, options={"start": start})
+    obs, r, term, trunc, info = env.step(FORWARD)
+    assert info["collided"] and not term and not trunc
+    np.testing.assert_allclose(info["pose"], [3.5, 1.5, 1.5 * math.pi])
+    assert r == pytest.approx(-0.1 + 0.1 / 2)  # staying counts as a visit
+    obs, r, term, trunc, info = env.step(TURN_LEFT)
+    assert not info["collided"]
+
+
+def test_collision_test_follows_the_whole_step():
+    free = np.ones((20, 20), bool)
+    free[:, 10] = False  # a one-cell (5 cm) wall at x in [0.5, 0.55)
+    tmap = TraversableMap(free, 0.05, (0.0, 0.0))
+    a, b = PlanarPose(0.42, 0.5, -math.pi / 2), PlanarPose(0.62, 0.5, -math.pi / 2)
+    assert tmap.is_free(np.array([[a.x, a.y], [b.x, b.y]])).all()  # both ends are free ...
+    assert not path_is_free(tmap, a, b)  # ... but the wall lies between them
+    pose, collided = execute(a, FORWARD, tmap, MotionConfig(**NO_NOISE), np.random.default_rng(0))
+    assert collided and pose == a
+
+
+def test_motion_noise_is_the_supplements_clipped_gaussian():
+    rng = np.random.default_rng(0)
+    cfg = MotionConfig()
+    start = PlanarPose(0.0, 0.0, 0.0)
+    fwd = np.array([[p.x, p.y] for p in (intended_pose(start, FORWARD, cfg, rng) for _ in range(4000))])
+    assert abs(fwd[:, 1].mean() - 0.20) < 0.003 and abs(fwd[:, 0].mean()) < 0.003
+    assert np.abs(fwd - [0.0, 0.2]).max() <= 0.10 + 1e-12  # clipped at 2 sigma
+    assert 0.040 < fwd[:, 0].std() < 0.050  # a 2-sigma clipped normal keeps 88% of sigma
+    yaws = np.array([math.degrees(intended_pose(start, TURN_LEFT, cfg, rng).yaw) for _ in range(4000)])
+    assert abs(yaws.mean() - 30.0) < 0.3 and np.abs(yaws - 30.0).max() <= 12.0 + 1e-9
+    right = math.degrees(intended_pose(start, TURN_RIGHT, MotionConfig(**NO_NOISE), rng).yaw)
+    assert right == pytest.approx(330.0)
+    # Every action draws the same amount of noise: the sequence does not depend on the actions taken.
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    intended_pose(start, FORWARD, cfg, r1)
+    intended_pose(start, TURN_LEFT, cfg, r2)
+    assert r1.bit_generator.state == r2.bit_generator.state
+
+
+# ---------------------------------------------------------------- determinism
+
+
+def run_episode(env, seed, actions, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    trace = [(obs, 0.0, info)]
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        trace.append((obs, r, info))
+        if term or trunc:
+            break
+    return trace
+
+
+def same(a, b) -> bool:
+    from gymnasium.utils.env_checker import data_equivalence
+
+    return all(data_equivalence(x[0], y[0], exact=True) and x[1] == y[1] and data_equivalence(x[2], y[2], exact=True)
+               for x, y in zip(a, b, strict=True))
+
+
+def test_same_seed_same_episode_and_different_seed_differs(toy):
+    actions = [FORWARD, TURN_LEFT, FORWARD, TURN_RIGHT, FORWARD, FORWARD, TURN_LEFT] * 3
+    t1 = run_episode(make(toy), 7, actions)
+    t2 = run_episode(make(toy), 7, actions)
+    assert same(t1, t2)
+    t3 = run_episode(make(toy), 8, actions)
+    assert not np.allclose(t1[0][2]["pose"], t3[0][2]["pose"])
+
+
+def test_live_mode_is_deterministic_under_a_seed(live_scene):
+    actions = [TURN_LEFT, FORWARD, TURN_RIGHT]
+    kw = dict(mode="live", n_points=256)
+    facing_texture = {"start": (1.5, 1.5, math.pi / 2)}  # in the textured half, looking at the x = 0 wall
+    t1 = run_episode(ActiveLocalizationEnv([live_scene.root], **kw), 3, actions, facing_texture)
+    t2 = run_episode(ActiveLocalizationEnv([live_scene.root], **kw), 3, actions, facing_texture)
+    assert same(t1, t2)
+    for obs, _, info in t1:  # the info and the observation agree about the estimate
+        assert (info["estimate"] is None) == (obs[VALID_KEY][0] == 0.0)
+        assert (info["n_hypotheses"] == 0) == (info["estimate"] is None) and info["n_hypotheses"] <= 4
+    assert any(info["estimate"] is not None for _, _, info in t1)  # RANSAC ran and its draws were repeated
+
+
+def test_motion_noise_is_the_same_in_both_modes_for_the_same_actions(toy, live_scene):
+    """RANSAC draws from its own child generator, so the live mode's trajectory equals the cached one's."""
+    actions = [FORWARD, TURN_LEFT, FORWARD, FORWARD]
+    start = {"start": (1.5, 1.5, -math.pi / 2)}
+    poses = {}
+    for mode in ("live", "cached"):
+        if mode == "live":
+            env = ActiveLocalizationEnv([live_scene.root], mode="live", n_points=256, max_steps=10)
+        else:  # the synthetic room has no lattice: the toy room's (free there too) shows the same noise
+            env = ActiveLocalizationEnv([toy.root], mode="cached", n_points=256, max_steps=10)
+        env.reset(seed=11, options=start)
+        poses[mode] = [env.step(a)[4]["pose"] for a in actions]
+    np.testing.assert_allclose(poses["live"], poses["cached"])
+
+
+# --------------------------------------------------------------------- history
+
+
+def test_history_is_reset_every_episode(toy):
+    env = make(toy)
+    obs, _ = env.reset(seed=1)
+    for _ in range(8):
+        obs, r, term, trunc, info = env.step(FORWARD)
+    hist = decode_map(obs[MAP_KEY])[2]
+    trav = decode_map(obs[MAP_KEY])[0] >= 0
+    assert hist[trav].min() < 0.05  # the last positions are on the map ...
+    obs, _ = env.reset(seed=2)
+    hist = decode_map(obs[MAP_KEY])[2]
+    assert np.all(hist[trav] == 1.0)  # ... and gone after a reset: no earlier frames
+    assert np.all(obs[POINTS_KEY][:, 5] == 0)
+
+
+def test_observation_channels(toy):
+    env = make(toy, **NO_NOISE)
+    obs, info = env.reset(seed=0, options={"start": (2.0, 1.5, 0.0)})  # confident heading: exact estimate
+    m = decode_map(obs[MAP_KEY])
+    off = m[0] < 0
+    assert off.any() and np.all(m[:, off] == -1.0)  # off the traversable area: -1 in every channel
+    maps = env.scene_maps()
+    r, c = maps.window.world_to_cell(np.array([[2.0, 1.5]]))[0]
+    assert m[1, r, c] == 0.0 and m[1][~off].max() > 0.2  # distance map centred on the estimate
+    assert np.all(m[2][~off] == 1.0)  # no history yet
+    pts = obs[POINTS_KEY].astype(np.float32)
+    hit = pts[:, 4] == 1
+    assert hit.any() and not hit.all()
+    # Hit points lie in front of the camera: looking along +y from y = 1.5, hits have y above the camera.
+    xyz = maps.xyz
+    assert np.all(xyz[hit, 1] > 1.5 - 0.1)
+    obs, *_ = env.step(TURN_LEFT)
+    assert np.all(obs[POINTS_KEY][:, 5].astype(np.float32)[hit] == pytest.approx(1 / 5, abs=1e-3))
+
+
+def test_a_frame_without_estimate_is_handled(toy):
+    env = make(toy, **NO_NOISE)
+    obs, info = env.reset(seed=0, options={"start": (2.0, 1.5, math.pi)})  # heading 6: the toy gives nothing
+    assert info["estimate"] is None and info["n_hypotheses"] == 0
+    assert info["error_cm"] == math.inf and not info["success"] and not info["confident"]
+    assert obs[VALID_KEY][0] == 0.0 and obs[CU_KEY].tolist() == [100.0, 100.0]
+    m = decode_map(obs[MAP_KEY])
+    assert np.all(m[1][m[0] >= 0] == 1.0)  # no position to draw
+    assert np.all(obs[POINTS_KEY][:, 4] == 0)
+    obs, r, term, trunc, info = env.step(TURN_LEFT)
+    assert info["estimate"] is not None and obs[VALID_KEY][0] == 1.0
+    assert obs in env.observation_space
+
+
+def test_ablation_switches(toy):
+    env = make(toy, use_camera_map=False)
+    obs, _ = env.reset(seed=0)
+    assert MAP_KEY not in obs and POINTS_KEY in obs and obs in env.observation_space
+    env = make(toy, use_world_map=False)
+    obs, _ = env.reset(seed=0)
+    assert POINTS_KEY not in obs and MAP_KEY in obs
+    with pytest.raises(ValueError):
+        make(toy, use_world_map=False, use_camera_map=False)
+
+
+def test_starts(toy):
+    env = make(toy, start="test")
+    starts = {(round(p.x, 4), round(p.y, 4)) for p in uf.read_test_starts(toy.root)}
+    for seed in range(5):
+        _, info = env.reset(seed=seed)
+        assert (round(info["pose"][0], 4), round(info["pose"][1], 4)) in starts
+    env = make(toy, start="uniform")
+    for seed in range(20):  # drawn starts where the stop rule already fires are drawn again
+        _, info = env.reset(seed=seed)
+        assert not info["confident"]
+    with pytest.raises(ValueError, match="not on a free cell"):
+        env.reset(seed=0, options={"start": (0.1, 0.1, 0.0)})
+
+
+def test_bad_scene_folders_are_named(toy, tmp_path):
+    with pytest.raises(FormatError, match="scene folder not found"):
+        ActiveLocalizationEnv([tmp_path / "nope"])
+    broken = tmp_path / "broken"
+    import shutil
+
+    shutil.copytree(toy.root, broken)
+    (SceneLayout(broken).uncertainty / "lattice.npz").unlink()
+    with pytest.raises(FormatError, match="lattice.npz"):
+        ActiveLocalizationEnv([broken])
+    env = make(toy)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(3)
+    with pytest.raises(ValueError):
+        EnvConfig(mode="fast")
+
+
+def test_optional_terminal_rewards_for_true_and_false_stops(toy, tmp_path):
+    env = make(toy, success_reward=1.0, false_stop_penalty=2.0, **NO_NOISE)
+    env.reset(seed=0, options={"start": (2.0, 1.5, -HEADING)})
+    _, r, term, _, info = env.step(TURN_LEFT)
+    assert term and info["success"] and r == pytest.approx(-0.1 + 0.1 / 2 + 1.0)
+    # A false positive: the camera uncertainty says "within 5 / 5" but the estimate is 30 cm off.
+    lying = write_toy_scene(tmp_path / "lying", ToyScene(wrong_cu=(1.0, 1.0), confident_headings=()))
+    env = ActiveLocalizationEnv([lying.root], success_reward=1.0, false_stop_penalty=2.0, start_retries=0, **NO_NOISE)
+    env.reset(seed=0, options={"start": (2.0, 1.5, 0.0)})
+    _, r, term, _, info = env.step(TURN_LEFT)
+    assert term and not info["success"] and r == pytest.approx(-0.1 + 0.1 / 2 - 2.0)

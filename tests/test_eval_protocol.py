@@ -1,0 +1,296 @@
+"""The evaluation harness: episode records, baselines, Markov localisation, parallel seeded resumable runs, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
+from aclkit.fileio import FormatError
+from eval import protocol as P
+from eval.episodes import Episode, StepRecord, accuracy_curve, read_results, summarise, write_results
+from eval.oracle_scene import build_oracle_dataset
+
+STARTS = 6
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return build_oracle_dataset(tmp_path_factory.mktemp("oracle-data"), scenes=1, test_starts=STARTS)
+
+
+@pytest.fixture(scope="module")
+def scene(dataset) -> tuple[str, Path]:
+    return P.dataset_test_scenes(dataset)[0]
+
+
+def _run(methods, scene, out: Path, **cfg):
+    config = P.EvalConfig(**{"workers": 1, "chunk_episodes": 3, **cfg})
+    units = P.plan_units({"dense": [scene]}, methods, config, out)
+    facts = P.run_units(units, config, out, progress=False)
+    return units, facts
+
+
+def _episodes(units, method):
+    return [e for u in units if u.method == method for e in read_results(u.path)[1]]
+
+
+# ------------------------------------------------------------------ records and metrics
+
+
+def _step(i, ok, reported=-1, cu=100.0):
+    return StepRecord(i, (1.0, 2.0, 0.5), (1.0, 2.0, 0.5) if ok else None, 1.0 if ok else math.inf,
+                      1.0 if ok else math.inf, ok, ok, cu, cu, cu < 5, None if i == 0 else 0, False, reported)
+
+
+def test_outcome_at_a_smaller_step_limit_cuts_the_episode():
+    # Fails until step 3, succeeds from step 3 on and stops at step 5.
+    e = Episode("m", "s", 0, 1, [_step(i, i >= 3) for i in range(6)], "stop-rule")
+    assert e.success and e.n_steps == 5
+    assert e.outcome_at_limit(2) == (False, False, 2)
+    assert e.outcome_at_limit(3) == (True, True, 3)
+    assert e.outcome_at_limit(100) == (True, True, 5)
+    # An answer taken from an earlier step (Turn-around) is kept when the episode is cut later.
+    t = Episode("m", "s", 0, 1, [_step(0, False), _step(1, True), _step(2, False, reported=1)], "policy-stop")
+    assert t.success and t.outcome_at_limit(1)[0] and t.outcome_at_limit(0) == (False, False, 0)
+    curve = accuracy_curve([e, t], 6)
+    assert curve["accuracy"][:4] == [0.0, 50.0, 50.0, 100.0]
+    s = summarise([e, t])
+    assert s["accuracy"] == 100.0 and s["steps"] == pytest.approx(3.5)
+
+
+def test_results_file_round_trip_and_damage(tmp_path):
+    eps = [Episode("m", "s", i, 7 + i, [_step(0, False), _step(1, True)], "stop-rule", 0.5, 0.4, 3, {"k": 1})
+           for i in (1, 0)]
+    path = write_results(tmp_path / "m" / "s.jsonl", {"settings_key": "abc"}, eps)
+    head, back = read_results(path)
+    assert head["settings_key"] == "abc" and [e.start_index for e in back] == [0, 1]
+    assert back[0].steps[0].error_deg == math.inf and back[1].to_json() == eps[0].to_json()
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:2] + ['{"kind": "episode", "method": "m"}']) + "\n")
+    with pytest.raises(FormatError, match="line 3"):
+        read_results(path)
+
+
+# ------------------------------------------------------------------ baselines
+
+
+def test_baselines_on_the_oracle_scene(scene, tmp_path):
+    methods = ["no-movement", "turn-around", "camera-descent-t1", "camera-descent-t2", "scene-descent", "random"]
+    units, facts = _run(methods, scene, tmp_path, max_steps=30)
+    assert facts["episodes_run"] == STARTS * len(methods)
+    by = {m: _episodes(units, m) for m in methods}
+    # Every start is >= 1 m from the localisable region: standing or turning cannot succeed.
+    assert summarise(by["no-movement"])["accuracy"] == 0.0
+    assert all(e.n_steps == 0 and e.end_reason == "policy-stop" for e in by["no-movement"])
+    assert summarise(by["turn-around"])["accuracy"] == 0.0
+    assert all(e.n_steps == 12 and all(s.action == 1 for s in e.steps[1:]) for e in by["turn-around"])
+    # Scene-descent walks its path to the localisable region.
+    sd = summarise(by["scene-descent"])
+    assert sd["accuracy"] >= 50.0
+    assert all(e.extra["path_m"] > 0.5 for e in by["scene-descent"])
+    # t+1 tries 3 actions per step, t+2 9 sequence ends per two-step plan (beam 2 of 3 first actions + 3 firsts).
+    for e in by["camera-descent-t1"]:
+        assert e.lookahead_queries == 3 * e.n_steps
+    for e in by["camera-descent-t2"]:
+        assert e.lookahead_queries % 9 == 0 and e.lookahead_queries >= 9 * (e.n_steps // 2)
+    # Every record's error is that of its estimate against its true pose.
+    for e in by["scene-descent"]:
+        s = e.steps[-1]
+        if s.estimate is not None:
+            assert s.success == (s.error_cm < 5 and s.error_deg < 5)
+    assert max(len(e.steps) for eps in by.values() for e in eps) <= 31
+
+
+def test_turn_around_answers_with_its_least_uncertain_frame(scene, tmp_path):
+    from eval.baselines import TurnAround
+
+    recs = [_step(0, False), _step(1, True, cu=3.0), _step(2, True, cu=1.0), _step(3, True, cu=2.0)]
+    assert TurnAround().reported(recs) == 2
+    assert TurnAround().reported([_step(0, False), _step(1, False)]) == 1  # no estimate anywhere: the last
+
+
+def test_camera_descent_takes_the_action_the_look_ahead_prefers(scene):
+    """From a pose in the localisable half where only one turn leads to a confident frame, t+1 takes that turn."""
+    from aclkit.uncertainty_format import read_lattice
+    from eval.baselines import CameraDescent, DescentConfig, LookAhead
+    from policy.env import ActiveLocalizationEnv
+
+    sid, d = scene
+    env = ActiveLocalizationEnv([d], config=P.env_config(P.EvalConfig(), "camera-descent-t1"))
+    lat = read_lattice(d)
+    ok = lat.success()
+    # A node with a failing heading k whose left neighbour k+1 succeeds and right neighbour k-1 fails.
+    k_n = lat.n_headings
+    for node in range(lat.n_nodes):
+        for k in range(k_n):
+            if not ok[node, k] and ok[node, (k + 1) % k_n] and not ok[node, (k - 1) % k_n]:
+                break
+        else:
+            continue
+        break
+    x, y = lat.positions[node]
+    start = PlanarPose(float(x), float(y), float(lat.headings[k]))
+    obs, info = env.reset(seed=0, options={"scene": sid, "start": start})
+    pol = CameraDescent(DescentConfig(horizon=1))
+    pol.reset(env, obs, info)
+    look = LookAhead(env, info)
+    scores = [look.score_at(look.after(start, a)) for a in (0, 1, 2)]
+    assert scores[1] < 1 and min(scores[0], scores[2]) >= 1  # turning left reaches a confident frame
+    if scores[0] >= 1:
+        assert pol.act(obs, info) == 1
+
+
+# ------------------------------------------------------------------ Markov localisation
+
+
+def _truth_rank(pol, pose: PlanarPose) -> float:
+    """Fraction of states more believed than the state nearest the true pose."""
+    sp = pol.space
+    c = int(np.argmin(np.hypot(*(sp.positions - [pose.x, pose.y]).T)))
+    k = int(round(pose.yaw / (2 * np.pi / len(sp.yaws)))) % len(sp.yaws)
+    return float((pol.belief > pol.belief[c * len(sp.yaws) + k]).mean())
+
+
+def test_markov_belief_tracks_the_truth_and_localises_while_moving(scene):
+    """One scan ranks the true state among the top 5% of states; while moving at random the belief keeps it in
+    the top 1% (the motion model is consistent with the environment's); the belief maximum reaches 20 cm / 90 deg
+    within 20 steps in at least half the episodes (the pillar breaks the room's symmetry); a turn turns it."""
+    from eval.markov import MarkovConfig, MarkovLocalisation
+    from policy.env import ActiveLocalizationEnv
+
+    sid, d = scene
+    env = ActiveLocalizationEnv([d], config=P.env_config(P.EvalConfig(), "markov"))
+    rng = np.random.default_rng(3)
+    free = env._data[0].free_xy
+    pol = MarkovLocalisation(MarkovConfig())
+    good = 0
+    for i in rng.choice(len(free), 4, replace=False):
+        p = PlanarPose(*free[i], float(rng.uniform(0, 2 * np.pi)))
+        obs, info = env.reset(seed=1, options={"scene": sid, "start": p})
+        pol.reset(env, obs, info)
+        assert _truth_rank(pol, p) < 0.05
+        for _ in range(20):
+            obs, _, _, _, info = env.step(pol.act(obs, info))
+            pol.observe(obs, info)
+        truth = PlanarPose(*info["pose"])
+        assert _truth_rank(pol, truth) < 0.01
+        deg, cm = pose_error(pol.estimate(info), world_from_cam_planar(truth))
+        good += deg < 90 and cm < 20
+    assert good >= 2
+    before = pol.space.pose(int(np.argmax(pol.belief)))
+    pol._last_action = 1
+    obs, _, _, _, info = env.step(1)
+    pol.observe(obs, info)
+    after = pol.space.pose(int(np.argmax(pol.belief)))
+    assert 10 < math.degrees((after.yaw - before.yaw) % (2 * math.pi)) < 50
+
+
+# ------------------------------------------------------------------ runs: seeds, workers, resume
+
+
+def _comparable(units, methods):
+    return {m: [json.dumps({k: v for k, v in e.to_json().items() if k not in ("wall_s", "cpu_s")})
+                for e in _episodes(units, m)] for m in methods}
+
+
+def test_parallel_run_reproduces_the_serial_run_and_reruns_skip(scene, tmp_path):
+    methods = ["random", "camera-descent-t2"]
+    serial, f1 = _run(methods, scene, tmp_path / "a", max_steps=8)
+    par, f2 = _run(methods, scene, tmp_path / "b", max_steps=8, workers=2)
+    assert f2["workers"] == 2 and f1["workers"] == 1
+    assert _comparable(serial, methods) == _comparable(par, methods)
+    # A rerun reuses every file.
+    _, f3 = _run(methods, scene, tmp_path / "a", max_steps=8)
+    assert f3["episodes_run"] == 0 and f3["units_skipped"] == len(methods)
+    # A changed setting recomputes (its settings key differs).
+    _, f4 = _run(["random"], scene, tmp_path / "a", max_steps=7)
+    assert f4["episodes_run"] == STARTS
+    # Another seed changes the episodes.
+    other, _ = _run(["random"], scene, tmp_path / "c", max_steps=8, seed=5)
+    assert _comparable(other, ["random"]) != _comparable(serial, ["random"])
+
+
+def test_an_interrupted_run_resumes_from_its_finished_chunks(scene, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = P.run_chunk
+
+    def flaky(task):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(P, "run_chunk", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        _run(["random"], scene, tmp_path, max_steps=8)
+    assert not list((tmp_path / "dense").rglob("*.jsonl"))  # no results file for an unfinished unit
+    assert len(list((tmp_path / ".parts").rglob("*.jsonl"))) == 1
+    monkeypatch.setattr(P, "run_chunk", real)
+    units, facts = _run(["random"], scene, tmp_path, max_steps=8)
+    assert facts["episodes_run"] == STARTS - 3
+    assert len(_episodes(units, "random")) == STARTS and not list((tmp_path / ".parts").rglob("*.jsonl"))
+
+
+def test_bad_inputs_are_named(dataset, tmp_path):
+    from eval import methods as M
+
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        M.expand("no-movement,nope")
+    with pytest.raises(FormatError, match="policy-missing.zip"):
+        M.expand("learned:missing")
+    with pytest.raises(ValueError, match="mode"):
+        P.EvalConfig(mode="fast")
+    empty = tmp_path / "empty"
+    (empty / "scenes").mkdir(parents=True)
+    (empty / "splits.yaml").write_text("train: []\ntest: [gone]\n")
+    assert P.dataset_test_scenes(empty) == []
+
+
+# ------------------------------------------------------------------ command line
+
+
+def test_cli_writes_the_report_and_metrics(dataset, tmp_path):
+    from eval.cli import main
+    from eval.report import load_results
+
+    out = tmp_path / "report"
+    rc = main(["--data", str(dataset), "--methods", "no-movement,scene-descent,turn-around", "--out", str(out),
+               "--starts", "3", "--workers", "1", "--max-steps", "30", "--no-frames"])
+    assert rc == 0
+    for name in ("report.html", "report.md", "metrics.json", "metrics.csv", "per_scene.csv", "curve.csv"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    res = load_results(out / "results")
+    for row in metrics["overall"]:
+        s = summarise(res.episodes[(row["stream"], row["method"])])
+        assert row["accuracy"] == s["accuracy"] and row["episodes"] == 3
+    assert metrics["curves"][0]["limit"][-1] == 30
+    md = (out / "report.md").read_text()
+    assert "Fine-scale accuracy" in md and "Coarse-scale accuracy" in md and "look-ahead" in md
+    assert main(["--data", str(dataset), "--methods", "nope", "--out", str(out)]) == 2
+
+
+def test_an_exported_policy_runs_as_a_method(scene, tmp_path):
+    """The learned-policy path end to end with an untrained network (the shipped checkpoint may not exist yet):
+    the environment gets the policy's observation settings and the episode is the policy's."""
+    from eval import methods as M
+    from policy.train import _build_policy, export_policy, load_config
+
+    cfg = load_config("cpu-small")
+    path = export_policy(_build_policy(cfg), cfg, tmp_path / "policy-untrained.zip")
+    name = f"learned:{path}"
+    assert M.spec(name).paper_key == "learned" and "(full)" in M.spec(name).label
+    cfg.env = dataclasses.replace(cfg.env, exploration_reward=0.0)  # the paper's "w/o R_e" settings
+    ablated = export_policy(_build_policy(cfg), cfg, tmp_path / "policy-untrained-no-re.zip")
+    assert M.spec(f"learned:{ablated}").paper_key == "learned-no-re"
+    assert P.env_config(P.EvalConfig(), name).observation == cfg.env.observation
+    units, facts = _run([name], scene, tmp_path / "out", max_steps=5, max_starts=2)
+    eps = _episodes(units, name)
+    assert len(eps) == 2 and all(s.action in (0, 1, 2) for e in eps for s in e.steps[1:])
+    assert all(e.end_reason in ("stop-rule", "step-limit") for e in eps)  # a learned policy never stops itself

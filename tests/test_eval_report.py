@@ -1,0 +1,76 @@
+"""The evaluation report renders in a real headless browser and is self-contained."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval import protocol as P
+from eval.report import write_report
+from eval.oracle_scene import build_oracle_dataset
+
+
+def _chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    raise FileNotFoundError("headless Chromium is needed for this test: run `make install` (Debian package "
+                            "'chromium', in the Makefile's APT_PACKAGES)")
+
+
+def _browser(*args: str) -> subprocess.CompletedProcess:
+    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--no-first-run",
+           "--virtual-time-budget=10000", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("report")
+    data = build_oracle_dataset(root / "data", scenes=1, test_starts=4)
+    out = root / "out"
+    config = P.EvalConfig(workers=1, max_steps=25)
+    units = P.plan_units({"dense": P.dataset_test_scenes(data)}, ["no-movement", "scene-descent", "random"],
+                         config, out / "results")
+    P.run_units(units, config, out / "results", progress=False)
+    write_report(out, frames=True)
+    return out
+
+
+def test_report_is_self_contained(report):
+    text = (report / "report.html").read_text()
+    refs = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']+)', text)
+    assert refs and all(r.startswith("data:image/png;base64,") for r in refs), [r[:40] for r in refs]
+    md = (report / "report.md").read_text()
+    for pic in re.findall(r"\]\((figures/[^)]+)\)", md):
+        assert (report / pic).is_file(), pic
+
+
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    page = (report / "report.html").resolve().as_uri()
+    dom = _browser("--dump-dom", page)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    body = re.search(r"<body[^>]*>", dom.stdout)
+    assert body, dom.stdout[:500]
+    images = re.search(r'data-images="(\d+)/(\d+)"', body.group(0))
+    assert images, body.group(0)  # the page's load handler ran
+    ok, total = int(images.group(1)), int(images.group(2))
+    assert total >= 3 and ok == total  # curve, trajectories, frames: every picture decoded
+    assert int(re.search(r'data-tables="(\d+)"', body.group(0)).group(1)) >= 4
+    assert "Fine-scale accuracy" in dom.stdout and "Scene-descent" in dom.stdout
+
+    shot = tmp_path / "shot.png"
+    r = _browser(f"--screenshot={shot}", "--window-size=1200,1600", page)
+    assert r.returncode == 0 and shot.is_file(), r.stderr[-2000:]
+    import matplotlib.image as mpimg
+
+    pixels = mpimg.imread(shot)
+    assert pixels.shape[0] >= 1000 and pixels.shape[1] >= 1000
+    # Text, tables and pictures: far from a blank page.
+    assert np.std(pixels[..., :3]) > 0.05 and (pixels[..., :3] < 0.5).mean() > 0.005
