@@ -34,7 +34,20 @@ Speed comes from the inputs: ``max_focal_px`` subsamples pixels before
 back-projection (a regular stride), so the clouds have about as many points as
 the finest voxel grid can hold; the estimator renders the reference only at
 those pixels. ``benchmarks/bench_camera_uncertainty.py`` measures both
-configurations on the same pairs and how often their verdicts agree.
+configurations on the same pairs and how often their verdicts agree. On the
+same full-resolution clouds the two backends agree to 1e-6 deg / cm.
+
+Measured (acl-synthetic test scenes, 640x480, shared 2-core machine):
+ours 16 ms single-threaded ICP + 11 ms (CPU) reference render per U_cu,
+against 180 ms ICP + 35 ms render for the paper's configuration (about 9x);
+verdicts agree on 95-97% of pairs (the rest sit in unstable registrations
+near the 5 cm boundary), precision within noise of the paper configuration's.
+
+Beyond the paper, ``min_reference_overlap`` (``CHECKED_ICP``) distrusts a
+registration when too little of the model at the estimate is seen: in scenes
+whose rooms repeat, a wrong estimate can align perfectly with the observation.
+``policy/stop_rule_analysis.py`` measures the stop rule's precision with and
+without it.
 """
 
 from __future__ import annotations
@@ -132,7 +145,11 @@ DEFAULT_ICP = ICPConfig()
 # In rooms that repeat (a shared furniture set, symmetric walls) the model at
 # a wrong estimate can align with the observation; what differs between the
 # twins (doors, walls, other furniture) is then predicted but not observed.
-# Measured with policy/stop_rule_analysis.py (see its report).
+# 0.8 was chosen on two test scenes (precision at 5/5 86.5% -> 94.8%, 5 of
+# 439 true positives lost); over 4500 samples in 7 acl-synthetic test scenes
+# it raises precision from 85.1% to 90.6% (87.9% on the 5 scenes not used to
+# choose it, from 84.3%). Exact 90/180-degree twins with the same furniture
+# stay indistinguishable from one frame.
 CHECKED_ICP = ICPConfig(min_reference_overlap=0.8)
 
 
