@@ -1,11 +1,12 @@
 """Evaluation protocol: episodes per second in one process against two worker processes (cached perception).
 
 A small set: the heuristic baselines with per-step work (Random, Camera-descent t+1 and t+2, Scene-descent,
-Markov and Active Markov localisation) from 8 stored test starts of one test scene, step limit 100. The scene is
+Markov and Active Markov localisation) from 16 stored test starts of one test scene, step limit 100. The scene is
 data/mini's processed test scene when its uncertainty outputs exist (real lattice), otherwise the
 rule-made oracle scene (``eval.oracle_scene``). Both runs must give identical episodes (seeded per start,
 independent of the worker count); the ratio serial / parallel wall time is the speed-up of 2 workers, which on
-a 2-core machine bounds what the full test split gains.
+a 2-core machine bounds what the full test split gains. Spawned workers pay their imports and scene loading
+once (measured separately); on the full split (thousands of episodes) that cost vanishes.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from eval import protocol as P
 from eval.episodes import read_results, summarise
 
 METHODS = ["random", "camera-descent-t1", "camera-descent-t2", "scene-descent", "markov", "active-markov"]
-STARTS = 8
+STARTS = 16
 MINI_SCENE = REPO_ROOT / "data" / "mini" / "scenes" / "mini-test-00"
 
 
@@ -51,6 +52,12 @@ def run() -> dict:
             scene, kind = (d.name, d), "oracle scene (data/mini not processed)"
         serial_s, serial = _run(scene, tmp / "serial", 1)
         parallel_s, parallel = _run(scene, tmp / "parallel", 2)
+        # What two spawned workers cost before their first episode (imports, scene loading): one tiny chunk each.
+        config = P.EvalConfig(workers=2, max_starts=2, chunk_episodes=1)
+        units = P.plan_units({"dense": [scene]}, ["no-movement"], config, tmp / "startup")
+        t0 = time.perf_counter()
+        P.run_units(units, config, tmp / "startup", progress=False)
+        startup_s = time.perf_counter() - t0
     same = all(_strip(serial["episodes"][m]) == _strip(parallel["episodes"][m]) for m in METHODS)
     n = STARTS * len(METHODS)
     metrics = {
@@ -58,6 +65,9 @@ def run() -> dict:
         "two_workers_s": {"value": round(parallel_s, 2), "unit": "s"},
         "speedup_two_workers": {"value": round(serial_s / parallel_s, 2), "unit": "x"},
         "serial_episodes_per_s": {"value": round(n / serial_s, 3), "unit": "episodes/s"},
+        "two_worker_startup_s": {"value": round(startup_s, 2), "unit": "s"},
+        "speedup_two_workers_without_startup": {"value": round(serial_s / max(1e-9, parallel_s - startup_s), 2),
+                                                "unit": "x"},
         "identical_episodes": {"value": bool(same), "unit": "bool"},
     }
     for m in METHODS:

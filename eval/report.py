@@ -482,7 +482,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
             "stop rule see coarser changes than live perception would; `--mode live` renders, localises and "
             "runs ICP at every pose instead (about 0.1-0.4 s per frame here).")
     all_notes = [LOOKAHEAD_NOTE] + mode_note + list(notes or []) + missing
-    gap = gap_lines(metrics)
+    gap = gap_lines(metrics) + diagnostics(res)
     fig_dir = out / "figures"
     for f in figures + [f for fs in scene_figs.values() for f in fs]:
         with fileio.atomic_path(fig_dir / f"{f.name}.png") as tmp:
@@ -580,6 +580,38 @@ def missing_methods(dense_methods: list[str]) -> list[str]:
         if absent:
             lines.append("Ablations without a checkpoint (rows missing, not estimated): " + ", ".join(absent) + ".")
     return lines
+
+
+def diagnostics(res: Results) -> list[str]:
+    """Facts behind the numbers: how good the start estimates are, how often greedy descent cycles, how far
+    Scene-descent walks."""
+    out = []
+    # The relocaliser's start estimates: from any method that answers with it (not the Markov beliefs).
+    any_eps = res.episodes.get(("dense", "no-movement")) or next(
+        (eps for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")),
+        [])
+    if any_eps:
+        first = [e.steps[0] for e in any_eps]
+        near = sum(s.error_cm < 100 and s.error_deg < 30 for s in first)
+        none = sum(s.estimate is None for s in first)
+        out.append(f"Start frames: the relocaliser's estimate is within 1 m / 30° of the truth at {near} of "
+                   f"{len(first)} test starts, missing at {none} (the starts are chosen >= 1 m from every "
+                   f"well-localised position, so most start estimates are far off: Scene-descent plans from them).")
+    for m in ("camera-descent-t1", "camera-descent-t2"):
+        eps = res.episodes.get(("dense", m), [])
+        capped = [e for e in eps if e.end_reason == "step-limit"]
+        if capped:
+            cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-20:]}) <= 3 for e in capped)
+            out.append(f"{label(m)}: {len(capped)} of {len(eps)} episodes reach the step limit; {cyc} of them spend "
+                       f"their last 20 steps on at most 3 positions (greedy descent cycling between poses).")
+    eps = res.episodes.get(("dense", "scene-descent"), [])
+    if eps:
+        paths = [e.extra.get("path_m", 0.0) for e in eps if "path_m" in e.extra]
+        planned_ok = sum(e.steps[e.extra.get("planned_at_step", 0)].error_cm < 100 for e in eps if "path_m" in e.extra)
+        out.append(f"Scene-descent: {len(paths)} of {len(eps)} episodes planned a path (mean {np.mean(paths):.2f} m), "
+                   f"{planned_ok} of them from an estimate within 1 m of the truth; "
+                   f"{sum(e.extra.get('bumps', 0) > 0 for e in eps)} bumped into obstacles while following it.")
+    return out
 
 
 def gap_lines(metrics: dict[str, Any]) -> list[str]:
