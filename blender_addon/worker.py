@@ -18,8 +18,8 @@ What each stage runs is what ``make dataset`` runs for it:
 
 Events go to stdout as ``@@aclkit {json}`` lines: ``log``, ``progress``
 (``done``/``total``) and one final ``result`` (``ok``, ``problem``). SIGTERM
-interrupts at the next Python instruction (between rendered frames), so
-``finally`` blocks clean up; the caller escalates to SIGKILL if that takes too
+interrupts at the next Python instruction, or during a render after the frame
+being rendered, so ``finally`` blocks clean up; the caller escalates to SIGKILL if that takes too
 long and removes leftovers itself.
 """
 
@@ -53,8 +53,25 @@ class _EventLog(logging.Handler):
         emit("log", text=text)
 
 
+# While Cycles renders, Python code runs inside the render engine's callbacks, and
+# Blender catches (prints and drops) any exception raised there, so a signal would
+# be lost. During a render the handler only records the request; the render loop
+# acts on it between frames (see ``run_render``).
+_defer_interrupt = False
+_interrupt_pending = False
+
+
 def _interrupt(signum, frame):
+    global _interrupt_pending
+    if _defer_interrupt:
+        _interrupt_pending = True
+        return
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _raise_if_interrupted() -> None:
+    if _interrupt_pending:
+        raise KeyboardInterrupt("signal during render")
 
 
 def stage_function(stage: str):
@@ -100,8 +117,15 @@ def run_render(spec, recipe_file: str, work: str) -> str | None:
 
     def progress(done: int, total: int) -> None:
         emit("progress", done=done, total=total, text=f"frame {done}/{total}")
+        _raise_if_interrupted()  # between two whole frames: the one just written stays
 
-    render_stream(work, recipe_file, progress=progress)
+    global _defer_interrupt
+    _defer_interrupt = True
+    try:
+        render_stream(work, recipe_file, progress=progress)
+    finally:
+        _defer_interrupt = False
+    _raise_if_interrupted()
     wanted = [k["name"] for k in plan["keyframes"]]
     have = list_frames(layout.stream(plan["stream"]))
     return None if have == wanted else f"{len(have)}/{len(wanted)} frames rendered"
