@@ -45,24 +45,25 @@ class ExecutorConfig:
 
 
 def run_tasks(fn: Callable[..., Any], items: Sequence[Any], config: ExecutorConfig = ExecutorConfig(),
-              desc: str = "tasks", unit: str = "task") -> list[Any]:
+              desc: str = "tasks", unit: str = "task", progress: bool = True) -> list[Any]:
     """``[fn(item) for item in items]``, on the configured backend, results in item order."""
     if not items:
         return []
+    bar = dict(desc=desc, unit=unit, disable=not progress)
     address = config.resolved_ray_address()
     if address:
-        return _run_ray(fn, items, config, address, desc, unit)
+        return _run_ray(fn, items, config, address, bar)
     if config.workers <= 1:
-        return [fn(item) for item in tqdm(items, desc=desc, unit=unit)]
-    return _run_pool(fn, items, config, desc, unit)
+        return [fn(item) for item in tqdm(items, **bar)]
+    return _run_pool(fn, items, config, bar)
 
 
-def _run_pool(fn, items, config: ExecutorConfig, desc: str, unit: str) -> list[Any]:
+def _run_pool(fn, items, config: ExecutorConfig, bar: dict) -> list[Any]:
     import multiprocessing
 
     results: dict[int, Any] = {}
     todo = list(range(len(items)))
-    bar = tqdm(total=len(items), desc=desc, unit=unit)
+    bar = tqdm(total=len(items), **bar)
     for attempt in range(config.retries + 1):
         died: list[int] = []
         # spawn, not fork: workers must not inherit Open3D / Mitsuba / numba thread pools.
@@ -88,7 +89,7 @@ def _run_pool(fn, items, config: ExecutorConfig, desc: str, unit: str) -> list[A
     return [results[i] for i in range(len(items))]
 
 
-def _run_ray(fn, items, config: ExecutorConfig, address: str, desc: str, unit: str) -> list[Any]:
+def _run_ray(fn, items, config: ExecutorConfig, address: str, bar: dict) -> list[Any]:
     import ray
 
     started = not ray.is_initialized()
@@ -103,12 +104,12 @@ def _run_ray(fn, items, config: ExecutorConfig, address: str, desc: str, unit: s
         index = {ref: i for i, ref in enumerate(refs)}
         results: dict[int, Any] = {}
         pending = list(refs)
-        with tqdm(total=len(items), desc=desc, unit=unit) as bar:
+        with tqdm(total=len(items), **bar) as shown:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
                     results[index[ref]] = ray.get(ref)
-                    bar.update()
+                    shown.update()
         return [results[i] for i in range(len(items))]
     finally:
         if started:

@@ -15,19 +15,19 @@ from pathlib import Path
 
 import yaml
 
-from aclkit import build
+from aclkit import build, fileio
 from aclkit.executor import ExecutorConfig
+from aclkit.recipe import recipe_path
 
 STAGES = ("scene", "scan")
 
 
 def _recipe(folder: Path) -> Path:
-    p = folder / "bench-tiny.yaml"
-    p.write_text(yaml.safe_dump({
-        "name": "bench-tiny", "seed": 5, "splits": {"train": 4, "test": 0},
-        "scene": {"rooms_min": 1, "rooms_max": 2, "area_min_m2": 14.0, "area_max_m2": 20.0,
-                  "area_mean_train_m2": 17.0, "area_mean_test_m2": 17.0, "texture_spacing_m": 0.05},
-        "map": {"resolution_m": 0.05, "min_traversable_m2": 3.0}}))
+    """The embedded ``tiny`` recipe with four scenes (two per worker)."""
+    data = fileio.read_yaml(recipe_path("tiny"))
+    data["splits"] = {"train": 4, "test": 0}
+    p = folder / "tiny-4.yaml"
+    p.write_text(yaml.safe_dump(data))
     return p
 
 

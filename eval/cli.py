@@ -102,6 +102,9 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--scenes", type=int, default=None, help="only the first N test scenes")
     s.add_argument("--starts", type=int, default=None, help="only the first N stored test starts per scene")
     s.add_argument("--workers", type=int, default=0, help="processes (default 0: one per core; 1: in this process)")
+    s.add_argument("--ray-address", default=None,
+                   help="run the episode chunks on this Ray cluster (default: RAY_ADDRESS if set; 'local' starts "
+                        "a private one); OUT must then be on storage every node sees")
     s.add_argument("--mode", choices=["cached", "live"], default="cached",
                    help="perception: the scene's pose lattice (cached, default) or render + localise + ICP (live)")
     s.add_argument("--max-steps", type=int, default=100, help="step limit (default 100, the paper's)")
@@ -126,15 +129,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"report: {paths['html']}")
             return 0
         config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
-                            max_starts=args.starts)
+                            ray_address=args.ray_address, max_starts=args.starts)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
         facts = evaluate(Path(args.data), args.methods, out, config, args.scenes, sparse,
                          Path(args.variants) if args.variants else None, frames=not args.no_frames)
     except (FormatError, ValueError) as e:
         log.error("%s", e)
         return 2
+    where = f"Ray at {facts['ray_address']}" if facts.get("ray_address") else f"{facts['workers']} worker(s)"
     print(f"{facts['episodes_run']} episodes run ({facts['units_skipped']} results files reused) in "
-          f"{facts['wall_s']:.1f} s on {facts['workers']} worker(s)")
+          f"{facts['wall_s']:.1f} s on {where}")
     print(f"report: {facts['report']['html']}")
     return 0
 

@@ -29,12 +29,10 @@ stopped.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import hashlib
 import json
 import logging
-import multiprocessing
 import os
 import shutil
 import time
@@ -47,6 +45,7 @@ import numpy as np
 from tqdm import tqdm
 
 from aclkit import fileio
+from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.conventions import PlanarPose, planar_from_world_from_cam, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout
@@ -66,6 +65,7 @@ class EvalConfig:
     max_steps: int = 100  # the paper's step limit
     seed: int = 0
     workers: int = 0  # processes; 0: one per available core; 1: in this process
+    ray_address: str | None = None  # a Ray cluster (else RAY_ADDRESS, if set): one Ray task per chunk
     chunk_episodes: int = 10  # episodes per work item (each finished item is a resume point)
     max_starts: int | None = None  # only the first N stored test starts per scene (quick runs)
     thresholds: Thresholds = field(default_factory=Thresholds)
@@ -182,8 +182,18 @@ def _env_for(scene_dir: str, env_cfg) -> Any:
     return _ENVS[key]
 
 
+_WORKER_READY = False
+
+
 def run_chunk(task: dict[str, Any]) -> dict[str, Any]:
-    """Run the episodes of one work item and write them (atomically) to its part file."""
+    """Run the episodes of one work item and write them (atomically) to its part file.
+
+    Idempotent (the executor may run it again after a lost worker): a rerun rewrites the same part file.
+    """
+    global _WORKER_READY
+    if task["one_thread"] and not _WORKER_READY:
+        _init_worker()
+        _WORKER_READY = True
     config: EvalConfig = task["config"]
     env = _env_for(task["scene_dir"], task["env_config"])
     if task["method"] not in _POLICIES:
@@ -251,7 +261,7 @@ def plan_units(scenes: dict[str, list[tuple[str, Path]]], methods: Sequence[str]
                 env_cfg = env_config(config, method)
                 record = {"method": described[method], "env": dataclasses.asdict(env_cfg),
                           "protocol": {k: v for k, v in dataclasses.asdict(config).items()
-                                       if k not in ("workers", "chunk_episodes", "max_starts")},
+                                       if k not in ("workers", "ray_address", "chunk_episodes", "max_starts")},
                           "scene": fp, "starts": [[round(p.x, 6), round(p.y, 6), round(p.yaw, 6)] for p in starts]}
                 units.append(Unit(stream, method, Path(scene_dir), scene_id, starts, settings_key(record),
                                   results_dir / stream / _safe(method) / f"{scene_id}.jsonl"))
@@ -301,30 +311,20 @@ def run_units(units: list[Unit], config: EvalConfig, results_dir: Path, progress
                           "starts": [(p.x, p.y, p.yaw) for p in u.starts[c0:c0 + config.chunk_episodes]],
                           "key": u.key, "part": str(part)})
         unit_parts[id(u)] = parts
+    ray_address = ExecutorConfig(ray_address=config.ray_address).resolved_ray_address()
     workers = config.workers or available_cores()
     workers = max(1, min(workers, len(tasks))) if tasks else 1
+    for t in tasks:  # parallel workers (processes or Ray tasks) each use one thread per numeric library
+        t["one_thread"] = workers > 1 or ray_address is not None
     total = sum(len(t["start_indices"]) for t in tasks)
     t0 = time.perf_counter()
     busy_s: dict[str, float] = {}
-    bar = tqdm(total=total, desc="episodes", unit="ep", disable=not progress)
-    try:
-        if workers == 1:
-            for t in tasks:
-                r = run_chunk(t)
-                busy_s[t["method"]] = busy_s.get(t["method"], 0.0) + r["wall_s"]
-                bar.update(r["episodes"])
-        elif tasks:
-            # Spawned, not forked: numba's OpenMP layer and Dr.Jit do not survive a fork.
-            with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker) as pool:
-                futures = {pool.submit(run_chunk, t): t for t in tasks}
-                for fut in cf.as_completed(futures):
-                    r = fut.result()
-                    m = futures[fut]["method"]
-                    busy_s[m] = busy_s.get(m, 0.0) + r["wall_s"]
-                    bar.update(r["episodes"])
-    finally:
-        bar.close()
+    # Each chunk writes its part file by path; only a small summary comes back (also from a Ray cluster,
+    # whose workers must see results_dir on shared storage).
+    executor = ExecutorConfig(workers=workers, ray_address=ray_address, cpus_per_task=1.0)
+    for t, r in zip(tasks, run_tasks(run_chunk, tasks, executor, desc=f"episodes ({total})", unit="chunk",
+                                     progress=progress)):
+        busy_s[t["method"]] = busy_s.get(t["method"], 0.0) + r["wall_s"]
     wall = time.perf_counter() - t0
     for u in todo:
         episodes: list[Episode] = []
@@ -334,7 +334,7 @@ def run_units(units: list[Unit], config: EvalConfig, results_dir: Path, progress
                                "scene_dir": str(u.scene_dir), "protocol": _jsonable(dataclasses.asdict(config))},
                       episodes)
         shutil.rmtree(parts_dir / u.stream / _safe(u.method) / u.scene_id, ignore_errors=True)
-    return {"wall_s": wall, "workers": workers, "episodes_run": total, "units_run": len(todo),
+    return {"wall_s": wall, "workers": workers, "ray_address": ray_address, "episodes_run": total, "units_run": len(todo),
             "units_skipped": len(units) - len(todo), "busy_s_by_method": busy_s}
 
 

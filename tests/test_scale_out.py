@@ -1,14 +1,17 @@
-"""Scale-out of `make dataset`: a local Ray head, a killed worker, a damaged file, a full disk.
+"""Scale-out of `make dataset` and `make eval`: a local Ray head, a killed worker, a damaged file, a full disk.
 
 The same tiny recipe is built serially and on Ray; scene files must be
 identical (checksums), apart from the .blend, which Blender does not write
-byte-identically (its mesh, map and scan outputs are).
+byte-identically (its mesh, map and scan outputs are). The same evaluation
+run serially and on Ray, with one of its workers killed, must give the same
+episodes.
 """
 
 from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -18,10 +21,10 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 from aclkit import build, fileio
 from aclkit.executor import ExecutorConfig, run_tasks
+from aclkit.recipe import recipe_path
 from aclkit.scene_format import is_complete
 
 STAGES = ("scene", "scan")
@@ -29,12 +32,9 @@ NOT_BYTE_IDENTICAL = {"scene.blend"}
 
 
 def tiny_recipe(tmp_path: Path) -> Path:
+    """The embedded ``tiny`` recipe (two one-room scenes), as a file of its own."""
     p = tmp_path / "tiny.yaml"
-    p.write_text(yaml.safe_dump({
-        "name": "tiny", "seed": 11, "splits": {"train": 2, "test": 0},
-        "scene": {"rooms_min": 1, "rooms_max": 1, "area_min_m2": 12.0, "area_max_m2": 14.0,
-                  "area_mean_train_m2": 13.0, "area_mean_test_m2": 13.0, "texture_spacing_m": 0.05},
-        "map": {"resolution_m": 0.05, "min_traversable_m2": 3.0}}))
+    shutil.copyfile(recipe_path("tiny"), p)
     return p
 
 
@@ -115,6 +115,51 @@ def test_ray_build_survives_a_killed_worker_and_matches_the_serial_build(tmp_pat
     again = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
     assert [r.status for r in again] == ["skipped", "complete"]
     assert checksums(tmp_path / "data") == checksums(serial)
+
+
+def _kill_first_eval_chunk(stop: threading.Event, killed: list[int]) -> None:
+    """SIGKILL the first Ray worker seen running an evaluation chunk (Ray titles it ``ray::run_chunk``)."""
+    while not stop.is_set() and not killed:
+        out = subprocess.run(["pgrep", "-f", "ray::run_chunk"], capture_output=True, text=True).stdout.split()
+        for pid in map(int, out):
+            try:
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                return
+            except OSError:
+                continue
+        time.sleep(0.02)
+
+
+def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_path, ray_head):
+    from eval import protocol as P
+    from eval.episodes import read_results
+    from eval.oracle_scene import build_oracle_dataset
+
+    scene = P.dataset_test_scenes(build_oracle_dataset(tmp_path / "oracle", scenes=1, test_starts=6))[0]
+    methods = ["random", "camera-descent-t1"]
+
+    def evaluate(out: Path, **cfg) -> tuple[dict, dict]:
+        config = P.EvalConfig(chunk_episodes=2, max_steps=8, **cfg)
+        units = P.plan_units({"dense": [scene]}, methods, config, out)
+        facts = P.run_units(units, config, out, progress=False)
+        episodes = {u.method: [{k: v for k, v in e.to_json().items() if k not in ("wall_s", "cpu_s")}
+                               for e in read_results(u.path)[1]] for u in units}
+        return episodes, facts
+
+    serial, _ = evaluate(tmp_path / "serial", workers=1)
+    stop, killed = threading.Event(), []
+    watcher = threading.Thread(target=_kill_first_eval_chunk, args=(stop, killed), daemon=True)
+    watcher.start()
+    try:
+        on_ray, facts = evaluate(tmp_path / "ray", workers=2, ray_address=ray_head)
+    finally:
+        stop.set()
+        watcher.join()
+    assert killed, "the test never caught an evaluation chunk to kill"
+    assert facts["ray_address"] == ray_head and facts["episodes_run"] == 2 * 6
+    assert on_ray == serial
+    assert not list((tmp_path / "ray" / ".parts").rglob("*.jsonl")), "part files are merged and removed"
 
 
 def _die_once(marker: str, item: int) -> int:
