@@ -355,3 +355,21 @@ def read_mesh_ply(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     if n_f and (f["k"] != 3).any():
         raise FormatError(path, "PLY faces must all be triangles")
     return v["p"].copy(), f["i"].astype(np.int32), v["c"].copy()
+
+
+def yaml_names(folder: Path) -> list[str]:
+    """The names (stems) of the YAML files in ``folder``, sorted."""
+    return sorted(p.stem for p in Path(folder).glob("*.yaml"))
+
+
+def named_yaml(name_or_path: str | Path, folder: Path, what: str) -> Path:
+    """A YAML file given by name (``mini``: ``folder/mini.yaml``) or by path; ``what`` names it in errors."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml"):
+        if not p.is_file():
+            raise FormatError(p, f"{what} file not found")
+        return p
+    p = Path(folder) / f"{name_or_path}.yaml"
+    if not p.is_file():
+        raise FormatError(p, f"no {what} named {str(name_or_path)!r}; available: {yaml_names(folder)}")
+    return p

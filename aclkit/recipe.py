@@ -468,20 +468,12 @@ def validate_qa(q: QAParams, where: Path | str) -> QAParams:
 
 
 def available_recipes() -> list[str]:
-    return sorted(p.stem for p in RECIPE_DIR.glob("*.yaml"))
+    return fileio.yaml_names(RECIPE_DIR)
 
 
 def recipe_path(name_or_path: str | Path) -> Path:
     """A recipe name (``mini``) or a path to a YAML file."""
-    p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml"):
-        if not p.is_file():
-            raise FormatError(p, "recipe file not found")
-        return p
-    p = RECIPE_DIR / f"{name_or_path}.yaml"
-    if not p.is_file():
-        raise FormatError(p, f"no recipe named {str(name_or_path)!r}; available: {available_recipes()}")
-    return p
+    return fileio.named_yaml(name_or_path, RECIPE_DIR, "recipe")
 
 
 def load_recipe(name_or_path: str | Path) -> Recipe:

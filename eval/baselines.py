@@ -32,6 +32,7 @@ estimate scores 100 / 100 everywhere in a plain room) are broken at random.
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +49,7 @@ ACTIONS = (FORWARD, TURN_LEFT, TURN_RIGHT)
 # ----------------------------------------------------------------- policy base
 
 
-class Policy:
+class Policy(abc.ABC):
     """Base of every evaluated method. One instance runs many episodes, one after another."""
 
     name = "policy"
@@ -62,8 +63,9 @@ class Policy:
         self.env = env
         self.lookahead_queries = 0
 
+    @abc.abstractmethod
     def act(self, obs: dict, info: dict) -> int | None:
-        raise NotImplementedError
+        """The next action (an index into ``ACTIONS``), or None to stop here."""
 
     def estimate(self, info: dict) -> np.ndarray | None:
         """The method's 4x4 world_from_cam estimate at this step: the relocaliser's hypothesis 0."""

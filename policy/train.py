@@ -149,19 +149,11 @@ def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def available_configs() -> list[str]:
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+    return fileio.yaml_names(CONFIG_DIR)
 
 
 def config_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml"):
-        if not p.is_file():
-            raise FormatError(p, "training configuration not found")
-        return p
-    p = CONFIG_DIR / f"{name_or_path}.yaml"
-    if not p.is_file():
-        raise FormatError(p, f"no training configuration named {str(name_or_path)!r}; available: {available_configs()}")
-    return p
+    return fileio.named_yaml(name_or_path, CONFIG_DIR, "training configuration")
 
 
 def load_config(name_or_path: str | Path) -> TrainConfig:
