@@ -168,6 +168,22 @@ SCENE_STAGES: dict[str, StageFn | str] = {
 }
 
 
+# The version of what each stage writes. Bump one when its outputs change meaning
+# or format: a complete scene built with an older version reruns that stage (and
+# every later stage it has) on the next `make dataset`, in place. Scenes whose
+# manifest predates this record count as version 1.
+STAGE_VERSIONS: dict[str, int] = {
+    "scene": 1,
+    "scan": 1,
+    "render": 1,
+    "shade": 1,
+    "model": 1,
+    "qa": 1,
+    "relocaliser": 1,
+    "uncertainty": 2,  # 2: lattice format 2 with the stop rules' evidence
+}
+
+
 def stage_function(stage: str) -> StageFn:
     fn = SCENE_STAGES[stage]
     if isinstance(fn, str):
@@ -185,6 +201,19 @@ def recorded_stages(scene_dir: Path) -> list[str]:
     return legacy + (["model"] if (SceneLayout(scene_dir).scene_model / "model.json").is_file() else [])
 
 
+def current_stages(scene_dir: Path) -> list[str]:
+    """The recorded stages of a complete scene up to the first one built by an older stage version."""
+    versions = fileio.read_json(scene_dir / "manifest.json").get("stage_versions", {})
+    current = []
+    for stage in recorded_stages(scene_dir):
+        if versions.get(stage, 1) != STAGE_VERSIONS[stage]:
+            log.info("%s: stage %s was built by version %s, now %s: it and later stages run again",
+                     scene_dir.name, stage, versions.get(stage, 1), STAGE_VERSIONS[stage])
+            break
+        current.append(stage)
+    return current
+
+
 def _marker(work: Path, stage: str) -> Path:
     return work / f".stage-{stage}.done"
 
@@ -193,9 +222,10 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
                 done: Sequence[str] = ()) -> SceneResult:
     """Run the stages in the scene's partial folder; write the manifest and move it into place.
 
-    ``done`` lists stages a complete ``scene_dir`` already has: the scene is
-    then upgraded (moved back to its partial folder with those stages marked
-    finished) instead of rebuilt.
+    ``done`` lists stages a complete ``scene_dir`` already has (current
+    versions): the scene is then upgraded (moved back to its partial folder with
+    those stages marked finished) instead of rebuilt. ``stages`` should include
+    the stages the scene had that are not in ``done`` (outdated ones run again).
     """
     work = scene_dir.with_name(f".{scene_dir.name}.partial")
     if done and scene_dir.is_dir():
@@ -226,7 +256,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         _marker(work, stage).touch()
     for stage in finished:
         _marker(work, stage).unlink()
-    write_manifest(work, {"stages": finished})
+    write_manifest(work, {"stages": finished, "stage_versions": {s: STAGE_VERSIONS[s] for s in finished}})
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
 
@@ -245,11 +275,14 @@ def run_scene_task(task: SceneTask) -> SceneResult:
     """Skip, upgrade or (re)build one scene; safe to run again after a crash (idempotent)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")  # pool/Ray workers
     done: list[str] = []
+    stages = tuple(task.stages)
     if task.scene_dir.is_dir() and not verify_manifest(task.scene_dir):
-        done = recorded_stages(task.scene_dir)
-        if set(task.stages) <= set(done):
+        done = current_stages(task.scene_dir)
+        # Outdated stages the scene has run again even when not asked for: its outputs must agree.
+        stages += tuple(s for s in recorded_stages(task.scene_dir) if s not in done and s not in stages)
+        if set(stages) <= set(done):
             return SceneResult(task.spec.scene_id, task.spec.split, "skipped")
-    return build_scene(task.spec, task.recipe_file, task.scene_dir, task.stages, done)
+    return build_scene(task.spec, task.recipe_file, task.scene_dir, stages, done)
 
 
 def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str] = tuple(SCENE_STAGES),

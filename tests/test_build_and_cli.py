@@ -135,6 +135,34 @@ def test_a_complete_scene_is_upgraded_with_a_new_stage_not_rebuilt(tmp_path, fak
                                                  stages=("scene",))] == ["skipped"]
 
 
+def test_a_stage_built_by_an_older_version_runs_again_with_the_later_ones(tmp_path, fake_builder, monkeypatch):
+    runs = []
+
+    def stage(name):
+        def fn(spec, recipe_file, work):
+            runs.append(name)
+            (work / f"{name}.txt").write_text(f"{name} v{build.STAGE_VERSIONS[name]}")
+        return fn
+
+    for name in ("scan", "render"):
+        monkeypatch.setitem(build.SCENE_STAGES, name, stage(name))
+    out = tmp_path / "data"
+    build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan", "render"))
+    scene = out / "scenes" / "tiny-train-00"
+    assert runs == ["scan", "render"]
+    assert fileio.read_json(scene / "manifest.json")["stage_versions"] == {"scene": 1, "scan": 1, "render": 1}
+    monkeypatch.setitem(build.STAGE_VERSIONS, "scan", 2)
+    # Asked only for the scene stage, the scene still gets its outdated scan (and the render after it) redone.
+    again = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
+    assert [r.status for r in again] == ["upgraded"]
+    assert runs == ["scan", "render", "scan", "render"]
+    assert fake_builder.read_text().split() == ["tiny-train-00"]  # the scene stage did not run again
+    assert (scene / "scan.txt").read_text() == "scan v2" and is_complete(scene)
+    assert fileio.read_json(scene / "manifest.json")["stage_versions"]["scan"] == 2
+    assert [r.status for r in build.build_dataset(recipe_file(tmp_path, train=1, test=0), out,
+                                                 stages=("scene",))] == ["skipped"]
+
+
 def test_new_recipe_settings_do_not_clash_but_changed_ones_do():
     old = {"name": "t", "render": {"samples": 2}, "qa": {"seed": 0}}
     assert build.recipe_clashes(old, {**old, "uncertainty": {"n_cd": 12}, "qa": {"seed": 0, "x": 1}}) == []
