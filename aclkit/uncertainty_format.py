@@ -35,7 +35,10 @@ from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout, TraversableMap, read_traversable_map
 
 LATTICE_FORMAT = "aclkit-pose-lattice"
-LATTICE_VERSION = 1
+# 2: optional stop-rule evidence (``LatticeStopEvidence``). Version-1 lattices still read (without it): they
+# serve the paper's stop rule; a rule that needs the evidence names the file and asks for a rebuild.
+LATTICE_VERSION = 2
+READABLE_LATTICE_VERSIONS = (1, 2)
 LATTICE_FILE = "lattice.npz"
 CAMERA_DRIVEN_FILE = "camera_driven.npy"
 WORLD_DRIVEN_FILE = "world_driven.npy"
@@ -64,6 +67,53 @@ def world_driven_path(scene_dir: Path | str) -> Path:
 
 
 @dataclass
+class LatticeStopEvidence:
+    """What the stop rules beyond the paper's read (``policy.camera_uncertainty.StopEvidence``), per frame.
+
+    N nodes x K headings, R = MAX_HYPOTHESES - 1 rivals (hypotheses 1..3 of the frame).
+    measured_below: the refined U_cu and the rivals were measured where hypothesis 0's U_cu (deg and cm)
+        is strictly below this (the stop candidates of every rule with thresholds up to it).
+    reference_overlap, source_overlap: (N, K) float32 in [0, 1] of hypothesis 0's registration (0 when
+        there is none or it failed).
+    refined_deg, refined_cm: (N, K) float32 U_cu of hypothesis 0 on the refining ICP configuration; NaN
+        where not measured, CU_NONE when it failed.
+    rival_deg, rival_cm, rival_overlap: (N, K, R) float32 U_cu and reference overlap of hypothesis 1 + r;
+        rival_separation_deg, rival_separation_cm: (N, K, R) float32 between its ICP-corrected pose and
+        hypothesis 0's (inf when its ICP failed). NaN where not measured or no such hypothesis.
+    """
+
+    measured_below: float
+    reference_overlap: np.ndarray
+    source_overlap: np.ndarray
+    refined_deg: np.ndarray
+    refined_cm: np.ndarray
+    rival_deg: np.ndarray
+    rival_cm: np.ndarray
+    rival_overlap: np.ndarray
+    rival_separation_deg: np.ndarray
+    rival_separation_cm: np.ndarray
+
+    ARRAYS = ("reference_overlap", "source_overlap", "refined_deg", "refined_cm", "rival_deg", "rival_cm",
+              "rival_overlap", "rival_separation_deg", "rival_separation_cm")
+
+
+def single_hypothesis_stop_evidence(n_hypotheses: np.ndarray, cu_deg: np.ndarray, cu_cm: np.ndarray,
+                                    measured_below: float = 20.0) -> LatticeStopEvidence:
+    """The evidence of a made-up lattice (toy and oracle scenes) with at most one hypothesis per frame: full
+    overlaps and a refined U_cu equal to U_cu, so that every stop rule gives the paper rule's verdicts."""
+    if np.any(n_hypotheses > 1):
+        raise ValueError("single_hypothesis_stop_evidence: frames with several hypotheses need their rivals")
+    n, k = n_hypotheses.shape
+    measured = (cu_deg < measured_below) & (cu_cm < measured_below)
+    overlap = (n_hypotheses > 0).astype(np.float32)
+    rival = np.full((n, k, MAX_HYPOTHESES - 1), np.nan, np.float32)
+    return LatticeStopEvidence(float(measured_below), overlap, overlap.copy(),
+                               np.where(measured, cu_deg, np.nan).astype(np.float32),
+                               np.where(measured, cu_cm, np.nan).astype(np.float32),
+                               *(rival.copy() for _ in range(5)))
+
+
+@dataclass
 class PoseLattice:
     """Relocaliser results on a lattice of traversable positions x uniformly spaced headings.
 
@@ -83,6 +133,7 @@ class PoseLattice:
         100 when there is no estimate or the ICP failed.
     seen_wd_mean: optional (N, K) float32 mean U_wd of the world-driven points the frame sees
         (NaN when it sees none); used to measure the agreement of U_cd and U_wd.
+    stop: optional ``LatticeStopEvidence`` (version 2; None: only the paper's stop rule can be replayed).
     """
 
     positions: np.ndarray
@@ -95,6 +146,7 @@ class PoseLattice:
     cu_deg: np.ndarray
     cu_cm: np.ndarray
     seen_wd_mean: np.ndarray | None = None
+    stop: LatticeStopEvidence | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -163,7 +215,37 @@ def check_lattice(lat: PoseLattice, where: Path | str) -> PoseLattice:
     if lat.seen_wd_mean is not None:
         s = lat.seen_wd_mean
         need(bool(np.all(np.isnan(s) | ((s >= 0) & (s <= 1)))), "seen_wd_mean: values outside [0, 1] (or NaN)")
+    if lat.stop is not None:
+        _check_stop_evidence(lat, where, need)
     return lat
+
+
+def _check_stop_evidence(lat: PoseLattice, where: Path | str, need) -> None:
+    st, (n, k) = lat.stop, lat.n_hypotheses.shape
+    r = MAX_HYPOTHESES - 1
+    need(math.isfinite(st.measured_below) and 0 < st.measured_below <= CU_NONE,
+         f"stop.measured_below: {st.measured_below} must lie in (0, {CU_NONE}]")
+    for name in LatticeStopEvidence.ARRAYS:
+        a = getattr(st, name)
+        shape = (n, k, r) if name.startswith("rival_") else (n, k)
+        need(isinstance(a, np.ndarray) and a.shape == shape and a.dtype == np.float32,
+             f"stop_{name}: expected {shape} float32, got {getattr(a, 'shape', None)} {getattr(a, 'dtype', None)}")
+    for name in ("reference_overlap", "source_overlap", "rival_overlap"):
+        a = getattr(st, name)
+        need(bool(np.all(np.isnan(a) | ((a >= 0) & (a <= 1)))) and
+             (name == "rival_overlap" or not np.isnan(a).any()), f"stop_{name}: values outside [0, 1]")
+    measured = (lat.cu_deg < st.measured_below) & (lat.cu_cm < st.measured_below)
+    for name in ("refined_deg", "refined_cm"):
+        a = getattr(st, name)
+        need(bool(np.all(np.isnan(a) == ~measured)), f"stop_{name}: must be given exactly where hypothesis 0's "
+                                                     f"U_cu is below {st.measured_below} (NaN elsewhere)")
+        need(bool(np.all(np.isnan(a) | ((a >= 0) & (a <= CU_NONE)))), f"stop_{name}: values outside [0, {CU_NONE}]")
+    has_rival = measured[..., None] & (np.arange(r)[None, None, :] < (lat.n_hypotheses[..., None] - 1))
+    for name in ("rival_deg", "rival_cm", "rival_overlap", "rival_separation_deg", "rival_separation_cm"):
+        a = getattr(st, name)
+        need(bool(np.all(np.isnan(a) == ~has_rival)), f"stop_{name}: must be given exactly for the hypotheses "
+                                                      "1.. of measured frames (NaN elsewhere)")
+        need(bool(np.all(np.isnan(a) | (a >= 0))), f"stop_{name}: negative values")
 
 
 def write_lattice(scene_dir: Path | str, lat: PoseLattice, meta: dict[str, Any]) -> Path:
@@ -177,6 +259,9 @@ def write_lattice(scene_dir: Path | str, lat: PoseLattice, meta: dict[str, Any])
               "cu_deg": lat.cu_deg, "cu_cm": lat.cu_cm}
     if lat.seen_wd_mean is not None:
         arrays["seen_wd_mean"] = lat.seen_wd_mean
+    if lat.stop is not None:
+        arrays["stop_measured_below"] = np.array(float(lat.stop.measured_below))
+        arrays.update({f"stop_{name}": getattr(lat.stop, name) for name in LatticeStopEvidence.ARRAYS})
     with fileio.atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **arrays)
@@ -201,12 +286,16 @@ def _load_lattice(path: Path) -> tuple[PoseLattice, dict[str, Any]]:
             meta = json.loads(str(z["meta"]))
             if meta.get("format") != LATTICE_FORMAT:
                 raise FormatError(path, f"not a pose lattice (format {meta.get('format')!r})")
-            if meta.get("version") != LATTICE_VERSION:
+            if meta.get("version") not in READABLE_LATTICE_VERSIONS:
                 raise FormatError(path, f"pose lattice version {meta.get('version')}, "
-                                        f"this reader knows {LATTICE_VERSION}")
+                                        f"this reader knows {list(READABLE_LATTICE_VERSIONS)}")
+            stop = None
+            if "stop_measured_below" in z.files:
+                stop = LatticeStopEvidence(float(z["stop_measured_below"]),
+                                           *(z[f"stop_{name}"] for name in LatticeStopEvidence.ARRAYS))
             lat = PoseLattice(z["positions"], z["headings"], float(z["spacing_m"]), z["hypotheses"],
                               z["n_hypotheses"], z["error_deg"], z["error_cm"], z["cu_deg"], z["cu_cm"],
-                              z["seen_wd_mean"] if "seen_wd_mean" in z.files else None)
+                              z["seen_wd_mean"] if "seen_wd_mean" in z.files else None, stop)
     except FormatError:
         raise
     except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:

@@ -93,7 +93,8 @@ def oracle_lattice(tmap: TraversableMap, spacing: float = 0.25, k: int = 12) -> 
                 hyps[i, j, 0] = off
                 err_deg[i, j], err_cm[i, j] = 10.0, 30.0
                 cu_deg[i, j] = cu_cm[i, j] = uf.CU_NONE
-    return uf.PoseLattice(nodes, headings, spacing, hyps, n_hyp, err_deg, err_cm, cu_deg, cu_cm)
+    return uf.PoseLattice(nodes, headings, spacing, hyps, n_hyp, err_deg, err_cm, cu_deg, cu_cm,
+                          stop=uf.single_hypothesis_stop_evidence(n_hyp, cu_deg, cu_cm))
 
 
 def build_oracle_scene(root: Path, test_starts: int = 8, seed: int = 0) -> Path:

@@ -182,7 +182,7 @@ def step_agreement(scenes: list[str], live_episodes: list[Episode], env_config: 
                                      env_config.hard_start_ucd) for s in scenes}
 
     def verdicts(p, pose: PlanarPose) -> tuple[bool, bool, bool]:
-        conf = p.estimate is not None and p.cu_deg < env_config.stop_deg and p.cu_cm < env_config.stop_cm
+        conf = p.estimate is not None and p.stop  # the environment's stop rule, whichever it is
         succ = False
         if p.estimate is not None:
             d, c = pose_error(p.estimate, world_from_cam_planar(pose))

@@ -10,12 +10,15 @@ Each step, at the true pose:
 * ``mode="live"``: render the instant RGB-D frame (``scene_renderer``),
   localise it (the scene's adapted ``Relocaliser`` with ``FAST_QUERY``
   settings; up to 4 hypotheses), compute the camera uncertainty of hypothesis 0
-  (``CameraUncertaintyEstimator``: coloured ICP against the scene model) and
-  the observation (``policy.observations``).
+  (``CameraUncertaintyEstimator``: coloured ICP against the scene model), the
+  stop rule's verdict (``stop_rule``: ``policy.camera_uncertainty.STOP_RULES``;
+  the extra checks of a rule beyond the paper's run only when hypothesis 0
+  passes its own) and the observation (``policy.observations``).
 * ``mode="cached"``: the same, with the relocaliser and ICP replaced by the
   scene's pose lattice (``<scene>/uncertainty/lattice.npz``, written by the
   uncertainty stage): the true pose snaps to the nearest lattice node and
-  heading, whose stored hypotheses and camera uncertainty are used. The lattice
+  heading, whose stored hypotheses, camera uncertainty and stop-rule evidence
+  (lattice version 2; a version-1 lattice serves only ``stop_rule="paper"``) are used. The lattice
   estimate's error is carried over to the true pose: estimate = H_lattice @
   (T_lattice^-1 @ T_true), i.e. the small offset between the true and the
   lattice pose is applied in the estimate's frame. A wrong estimate (the twin
@@ -59,6 +62,7 @@ from policy.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps,
 MODES = ("live", "cached")
 STARTS = ("uniform", "hard", "mixed", "test")
 ICP_CONFIGS = ("default", "paper")
+STOP_RULES = ("paper", "checked", "ambiguity")  # the keys of policy.camera_uncertainty.STOP_RULES
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,11 @@ class EnvConfig:
     max_steps: int = 100  # the evaluation limit of the paper (its code trained with 200)
     stop_cm: float = 5.0  # lambda_cu: stop when the camera uncertainty is below both
     stop_deg: float = 5.0
+    # Which stop rule judges the estimate at those thresholds (policy.camera_uncertainty.STOP_RULES): "paper"
+    # (U_cu alone, the paper's), "checked" (plus the reference-overlap check), "ambiguity" (the default, ours:
+    # overlap check, refined U_cu and no other hypothesis explaining the frame as well; 94.7% precision at 5/5
+    # on the acl-synthetic test scenes against the paper rule's 84.8%, benchmarks/results/stop_rule_figure4.json).
+    stop_rule: str = "ambiguity"
     success_cm: float = 5.0  # success of the final estimate against the truth
     success_deg: float = 5.0
     slack_reward: float = -0.1
@@ -103,6 +112,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.start must be one of {STARTS}, got {self.start!r}")
         if self.icp not in ICP_CONFIGS:
             raise ValueError(f"EnvConfig.icp must be one of {ICP_CONFIGS}, got {self.icp!r}")
+        if self.stop_rule not in STOP_RULES:
+            raise ValueError(f"EnvConfig.stop_rule must be one of {STOP_RULES}, got {self.stop_rule!r}")
         if self.max_steps < 1:
             raise ValueError(f"EnvConfig.max_steps must be >= 1, got {self.max_steps}")
         for name in ("stop_cm", "stop_deg", "success_cm", "success_deg", "visit_cell_m", "hard_start_distance_m"):
@@ -257,6 +268,39 @@ def scene_uncertainty_estimator(root: str, intr: Intrinsics, icp: str):
     return cu.CameraUncertaintyEstimator(root, intr, cu.PAPER_ICP if icp == "paper" else cu.DEFAULT_ICP)
 
 
+def stop_rule(config: EnvConfig):
+    """The ``StopRule`` the environment applies: ``config.stop_rule`` at ``stop_cm`` / ``stop_deg``."""
+    from policy import camera_uncertainty as cu
+
+    return cu.STOP_RULES[config.stop_rule].with_thresholds(config.stop_cm, config.stop_deg)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_stop_checker(root: str, intr: Intrinsics, icp: str, rule):
+    """The live mode's stop rule on one scene (the step's estimator shared; a refining one if the rule refines)."""
+    from policy import camera_uncertainty as cu
+
+    refiner = cu.CameraUncertaintyEstimator(root, intr, rule.refine) if rule.refine is not None else None
+    return cu.StopRuleChecker(rule, scene_uncertainty_estimator(root, intr, icp), refiner)
+
+
+def check_lattice_serves(root: str, config: EnvConfig) -> None:
+    """FormatError naming the lattice when it lacks the evidence ``config``'s stop rule reads."""
+    from aclkit.uncertainty_format import lattice_path
+
+    if not stop_rule(config).reads_evidence:
+        return  # U_cu alone: every lattice has it
+    stop = scene_lattice(root).stop
+    if stop is None:
+        raise FormatError(lattice_path(root), f"pose lattice has no stop-rule evidence (written before lattice "
+                                              f"version 2): stop_rule={config.stop_rule!r} needs it; rebuild the "
+                                              f"scene's uncertainty stage, or use stop_rule='paper'")
+    if max(config.stop_cm, config.stop_deg) > stop.measured_below:
+        raise FormatError(lattice_path(root), f"stop-rule evidence was measured below {stop.measured_below:g} only; "
+                                              f"stop_cm / stop_deg must not exceed it for stop_rule="
+                                              f"{config.stop_rule!r}")
+
+
 # ------------------------------------------------------------------- perception
 
 
@@ -268,6 +312,7 @@ class Perception:
     cu_deg: float
     cu_cm: float
     points_cam: np.ndarray  # (M, 3) camera-frame points for the world-driven hits
+    stop: bool  # the stop rule's verdict on hypothesis 0 (EnvConfig.stop_rule)
     color: np.ndarray | None = None  # the frame's colour (live: full size; cached: the small hit frame)
     lattice_index: tuple[int, int] | None = None
 
@@ -280,10 +325,12 @@ def perceive_live(data: SceneData, config: EnvConfig, true_pose: np.ndarray, rng
     frame = fast_renderer(str(data.root), data.intr).render(true_pose)
     reloc = scene_relocaliser(str(data.root), config.relocaliser_threads)
     hyps = [np.asarray(h.world_from_cam, np.float64) for h in reloc.localise(frame.color, frame.depth, data.intr, rng)]
-    estimator = scene_uncertainty_estimator(str(data.root), data.intr, config.icp)
-    cu = estimator(frame.color, frame.depth, hyps[0] if hyps else None)
+    checker = scene_stop_checker(str(data.root), data.intr, config.icp, stop_rule(config))
+    decision = checker(frame.color, frame.depth, hyps[0] if hyps else None, hyps[1:])
+    cu = decision.evidence.uncertainty
     pts = frame_points(frame.depth, data.intr, config.observation.hit_frame_width)
-    return Perception(hyps, float(cu.rotation_deg), float(cu.translation_cm), pts, frame.color)
+    return Perception(hyps, float(cu.rotation_deg), float(cu.translation_cm), pts, decision.stop and bool(hyps),
+                      frame.color)
 
 
 def hit_intrinsics(intr: Intrinsics, width: int) -> Intrinsics:
@@ -309,10 +356,23 @@ def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose) -> Per
         cu_deg, cu_cm = float(lattice.cu_deg[node, heading]), float(lattice.cu_cm[node, heading])
     else:
         cu_deg = cu_cm = CU_MAX
+    stop = bool(hyps) and lattice_stop(lattice, node, heading, config)
     small = hit_intrinsics(data.intr, config.observation.hit_frame_width)
     frame = fast_renderer(str(data.root), small).render(true_pose)
     pts = frame_points(frame.depth, small, config.observation.hit_frame_width)
-    return Perception(hyps, cu_deg, cu_cm, pts, frame.color, (int(node), int(heading)))
+    return Perception(hyps, cu_deg, cu_cm, pts, stop, frame.color, (int(node), int(heading)))
+
+
+def lattice_stop(lattice, node: int, heading: int, config: EnvConfig) -> bool:
+    """The stop rule's verdict on a lattice frame's hypothesis 0, from what the lattice stored."""
+    from policy import camera_uncertainty as cu
+
+    rule = stop_rule(config)
+    deg, cm = float(lattice.cu_deg[node, heading]), float(lattice.cu_cm[node, heading])
+    u = cu.CameraUncertainty(deg, cm, bool(lattice.n_hypotheses[node, heading] > 0) and max(deg, cm) < CU_MAX)
+    if lattice.stop is None:  # a version-1 lattice: U_cu only (check_lattice_serves refused the other rules)
+        return u.confident(rule.cm, rule.deg)
+    return rule.fires(cu.lattice_stop_evidence(lattice.stop, node, heading, u))
 
 
 # -------------------------------------------------------------------- the env
@@ -351,6 +411,7 @@ class ActiveLocalizationEnv(gym.Env):
             scene_maps(str(d.root), c.observation, c.hard_start_distance_m, c.hard_start_ucd)
             if c.mode == "cached":
                 scene_lattice(str(d.root))
+                check_lattice_serves(str(d.root), c)
             if c.start == "test" and not scene_test_starts(str(d.root)):
                 raise FormatError(SceneLayout(d.root).test_starts, "no test starts")
         set_render_threads(c.render_threads)
@@ -373,7 +434,7 @@ class ActiveLocalizationEnv(gym.Env):
         return perceive_cached(self._scene, self.config, pose)
 
     def _confident(self, p: Perception) -> bool:
-        return p.estimate is not None and p.cu_deg < self.config.stop_deg and p.cu_cm < self.config.stop_cm
+        return p.estimate is not None and p.stop
 
     def _visit(self, pose: PlanarPose) -> int:
         cell = (math.floor(pose.x / self.config.visit_cell_m), math.floor(pose.y / self.config.visit_cell_m))

@@ -25,20 +25,32 @@ How a sample is drawn (scene s, index i, all randomness from
     relocaliser's errors are mostly tiny or huge; these fill in the range
     around both decision boundaries (5 and 20), where the rule is tested.
 * U_cu: ``CameraUncertaintyEstimator`` (the scene model rendered at the
-  estimate) with ``DEFAULT_ICP``, and the registration's reference overlap,
-  so the rule with ``CHECKED_ICP``'s overlap check (and other minimums) is
-  scored on the same registrations; every ``--paper-every``-th sample also
-  with ``PAPER_ICP``, to compare verdicts on the same inputs.
+  estimate) with ``DEFAULT_ICP``, and the registration's reference and source
+  overlaps; every ``--paper-every``-th sample also with ``PAPER_ICP``, to
+  compare verdicts on the same inputs.
+* the stop rules' extra evidence, for every sample whose U_cu is below
+  ``EXTRA_BELOW`` (20, whatever its overlaps): U_cu again with ``REFINE_ICP``
+  and the ICP check of every other relocaliser hypothesis of the frame (for
+  the perturbed kind, whose estimate is not the relocaliser's, the frame is
+  localised for this and all its hypotheses are rivals). Every rule of
+  ``policy.camera_uncertainty`` (``StopRule``) is then decided from the rows
+  by ``StopRule.fires``, the definition the environment uses.
+
+Honesty protocol: the rules' settings are chosen on the train split
+(``--split train --grid``: ``rule_grid`` scores a grid of them) and reported
+on the test split.
 
 Outputs in ``--out``: ``rows/<scene>/chunk-XXXXX.json`` (per-sample rows,
 written atomically per chunk; a rerun computes only missing ones),
 ``stop_rule.json`` (the numbers: precision and recall at 5/5 and 20/20,
-overall, per kind and per scene, for the paper's rule and with the
-reference-overlap check at each of ``OVERLAP_GATES``; the paper-config
+overall, per kind and per scene, for the paper's rule, with the
+reference-overlap check at each of ``OVERLAP_GATES``, and for the named rules
+under ``rules``; what the extra evidence costs; the paper-config
 comparison), ``stop_rule_histogram.png`` (true error against U_cu: rotation,
 translation, and their maximum, whose "< 5" is the stop rule).
 
-    python -m policy.stop_rule_analysis --data data/acl-synthetic --data data/mini --samples 4500 --out OUT
+    python -m policy.stop_rule_analysis --data data/acl-synthetic --split train --grid --samples 3000 --out OUT1
+    python -m policy.stop_rule_analysis --data data/acl-synthetic --samples 4500 --paper-every 10 --out OUT2
 """
 
 from __future__ import annotations
@@ -67,9 +79,15 @@ KINDS = ("relocaliser", "perturbed")
 THRESHOLDS = (5.0, 20.0)  # cm and degrees, both strictly below
 SMALL_PERTURBATION = 10.0  # M for half of the perturbed samples (cm and degrees)
 LARGE_PERTURBATION = 40.0  # M for the other half
-ROW_FIELDS = ("index", "kind", "x", "y", "yaw", "true_deg", "true_cm", "cu_deg", "cu_cm", "converged", "overlap", "ms",
-              "paper_deg", "paper_cm", "paper_converged", "paper_overlap", "paper_ms")
-ROW_VERSION = 2  # bump when what a row holds or how it is drawn changes: old caches are then refused
+ROW_FIELDS = ("index", "kind", "x", "y", "yaw", "true_deg", "true_cm", "cu_deg", "cu_cm", "converged", "overlap",
+              "source_overlap", "ms", "n_hypotheses", "refined_deg", "refined_cm", "refined_converged", "refine_ms",
+              "rivals", "rivals_ms", "paper_deg", "paper_cm", "paper_converged", "paper_overlap", "paper_ms")
+# A rival: another relocaliser hypothesis of the frame, checked by ICP (policy.camera_uncertainty.RivalEvidence)
+RIVAL_FIELDS = ("hypothesis", "deg", "cm", "converged", "overlap", "separation_deg", "separation_cm")
+ROW_VERSION = 3  # bump when what a row holds or how it is drawn changes: old caches are then refused
+# The extra evidence (refined U_cu, rivals) is measured for every sample whose U_cu is below this (the
+# coarsest threshold), whatever the overlaps: every rule evaluated here can then be scored from the rows.
+EXTRA_BELOW = 20.0  # = policy.camera_uncertainty.STOP_EVIDENCE_BELOW (checked in summarise), >= max(THRESHOLDS)
 # Reference-overlap minimums evaluated on top of the paper's rule (policy.camera_uncertainty.CHECKED_ICP uses 0.8)
 OVERLAP_GATES = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)
 
@@ -86,8 +104,10 @@ class AnalysisSettings:
 # ------------------------------------------------------------------ scenes
 
 
-def test_scenes(datasets: Iterable[Path | str]) -> list[Path]:
-    """Complete test scenes (``manifest.json`` present, split "test") of the datasets, sorted by id.
+def test_scenes(datasets: Iterable[Path | str], split: str = "test") -> list[Path]:
+    """Complete scenes of ``split`` (``manifest.json`` present) of the datasets, sorted by id.
+
+    The thresholds of the stop rules are chosen on the "train" split and reported on "test".
 
     A scene is also required to hold what the analysis reads: the scene model,
     the adapted relocaliser, the traversable map and the scan plan.
@@ -99,7 +119,7 @@ def test_scenes(datasets: Iterable[Path | str]) -> list[Path]:
             raise FormatError(scenes_dir, "dataset has no scenes/ folder")
         for root in sorted(p for p in scenes_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
             layout = SceneLayout(root)
-            if not layout.manifest.is_file() or read_metadata(layout).split != "test":
+            if not layout.manifest.is_file() or read_metadata(layout).split != split:
                 continue
             missing = [p for p in (layout.scene_model / "mesh.ply", layout.relocaliser, layout.traversable_map,
                                    layout.scan_plan) if not p.is_file()]
@@ -169,7 +189,8 @@ class SceneSampler:
     """What a worker needs for one scene: renderer, relocaliser, estimators, free cells."""
 
     def __init__(self, root: Path, paper: bool, threads: int | None):
-        from policy.camera_uncertainty import DEFAULT_ICP, PAPER_ICP, CameraUncertaintyEstimator
+        from policy.camera_uncertainty import (AMBIGUITY_RULE, DEFAULT_ICP, PAPER_ICP, REFINE_ICP,
+                                               CameraUncertaintyEstimator, StopRuleChecker)
         from policy.relocaliser import FAST_QUERY, Relocaliser
         from policy.renderer import scene_renderer
 
@@ -185,6 +206,9 @@ class SceneSampler:
         self.reloc = Relocaliser.load(layout.relocaliser).with_query_settings(
             dataclasses.replace(FAST_QUERY, num_threads=threads))
         self.estimator = CameraUncertaintyEstimator(root, self.intr, DEFAULT_ICP)
+        # Measures the extra evidence of candidates; which rule judges it is decided in the summary.
+        self.checker = StopRuleChecker(AMBIGUITY_RULE, self.estimator,
+                                       CameraUncertaintyEstimator(root, self.intr, REFINE_ICP))
         self.paper = CameraUncertaintyEstimator(root, self.intr, PAPER_ICP) if paper else None
 
     def sample(self, index: int, settings: AnalysisSettings) -> dict[str, Any]:
@@ -193,6 +217,7 @@ class SceneSampler:
         planar = random_free_pose(self.free_xy, self.resolution, rng)
         truth = world_from_cam_planar(planar)
         frame = self.renderer.render(truth)
+        hyps = None
         if kind == "relocaliser":
             hyps = self.reloc.localise(frame.color, frame.depth, self.intr, rng)
             estimate = hyps[0].world_from_cam if hyps else None
@@ -203,11 +228,36 @@ class SceneSampler:
         t0 = time.perf_counter()
         reg = self.estimator.register(frame.color, frame.depth, estimate)
         ms = 1e3 * (time.perf_counter() - t0)
-        cu = reg.uncertainty()  # the paper's rule; the overlap check is applied in the summary
+        cu = reg.uncertainty()  # the paper's rule; the overlap checks are applied in the summary
         row = {"index": index, "kind": kind, "x": planar.x, "y": planar.y, "yaw": planar.yaw,
                "true_deg": true_deg, "true_cm": true_cm, "cu_deg": cu.rotation_deg, "cu_cm": cu.translation_cm,
-               "converged": cu.converged, "overlap": reg.reference_overlap, "ms": ms,
+               "converged": cu.converged, "overlap": reg.reference_overlap, "source_overlap": reg.source_overlap,
+               "ms": ms, "n_hypotheses": None if hyps is None else len(hyps),
+               "refined_deg": None, "refined_cm": None, "refined_converged": None, "refine_ms": None,
+               "rivals": None, "rivals_ms": None,
                "paper_deg": None, "paper_cm": None, "paper_converged": None, "paper_overlap": None, "paper_ms": None}
+        if cu.confident(EXTRA_BELOW, EXTRA_BELOW):
+            # A stop candidate for some rule: the refined U_cu and the checks of the other hypotheses. The
+            # perturbed kind's estimate is not the relocaliser's: every hypothesis of the frame is a rival.
+            if hyps is None:
+                hyps = self.reloc.localise(frame.color, frame.depth, self.intr, rng)
+                row["n_hypotheses"] = len(hyps)
+                alternatives = [h.world_from_cam for h in hyps]
+                first = 0
+            else:
+                alternatives = [h.world_from_cam for h in hyps[1:]]
+                first = 1
+            t0 = time.perf_counter()
+            refined, _ = self.checker.extra(frame.color, frame.depth, estimate, reg, [], rivals=False)
+            t1 = time.perf_counter()
+            _, rivals = self.checker.extra(frame.color, frame.depth, estimate, reg, alternatives, refine=False)
+            t2 = time.perf_counter()
+            row.update(refined_deg=refined.rotation_deg, refined_cm=refined.translation_cm,
+                       refined_converged=refined.converged, refine_ms=1e3 * (t1 - t0), rivals_ms=1e3 * (t2 - t1),
+                       rivals=[{"hypothesis": first + j, "deg": r.uncertainty.rotation_deg,
+                                "cm": r.uncertainty.translation_cm, "converged": r.uncertainty.converged,
+                                "overlap": r.reference_overlap, "separation_deg": r.separation_deg,
+                                "separation_cm": r.separation_cm} for j, r in enumerate(rivals)])
         if self.paper is not None and settings.paper_every and index % settings.paper_every == 0:
             t0 = time.perf_counter()
             preg = self.paper.register(frame.color, frame.depth, estimate)
@@ -267,6 +317,9 @@ def read_chunk(path: Path, settings: AnalysisSettings) -> list[dict[str, Any]]:
     for r in data["rows"]:
         if not isinstance(r, dict) or set(r) != set(ROW_FIELDS):
             raise FormatError(path, f"a row does not have exactly the fields {list(ROW_FIELDS)}")
+        if r["rivals"] is not None and not all(isinstance(v, dict) and set(v) == set(RIVAL_FIELDS)
+                                               for v in r["rivals"]):
+            raise FormatError(path, f"a rival does not have exactly the fields {list(RIVAL_FIELDS)}")
     return data["rows"]
 
 
@@ -275,11 +328,14 @@ def write_chunk(path: Path, settings: AnalysisSettings, rows: list[dict[str, Any
 
 
 def _settings_key(settings: AnalysisSettings) -> dict[str, Any]:
-    from policy.camera_uncertainty import DEFAULT_ICP, PAPER_ICP
+    from policy.camera_uncertainty import DEFAULT_ICP, PAPER_ICP, REFINE_ICP, STOP_EVIDENCE_BELOW
 
+    if EXTRA_BELOW != STOP_EVIDENCE_BELOW or EXTRA_BELOW < max(THRESHOLDS):
+        raise RuntimeError("EXTRA_BELOW must equal policy.camera_uncertainty.STOP_EVIDENCE_BELOW and cover THRESHOLDS")
     # chunk size only groups rows; it does not change them
     return {"row_version": ROW_VERSION, "seed": settings.seed, "paper_every": settings.paper_every,
-            "icp": dataclasses.asdict(DEFAULT_ICP),
+            "icp": dataclasses.asdict(DEFAULT_ICP), "refine_icp": dataclasses.asdict(REFINE_ICP),
+            "extra_below": EXTRA_BELOW,
             "paper_icp": dataclasses.asdict(PAPER_ICP) if settings.paper_every else None,
             "perturbation_cm_deg": [SMALL_PERTURBATION, LARGE_PERTURBATION]}
 
@@ -305,7 +361,12 @@ def _num(v: Any) -> float:
 def verdict_stats(true_deg: np.ndarray, true_cm: np.ndarray, cu_deg: np.ndarray, cu_cm: np.ndarray,
                   converged: np.ndarray, threshold: float) -> dict[str, Any]:
     """Precision and recall of "U_cu within threshold" as a predictor of "truly within threshold"."""
-    claimed = converged & (cu_deg < threshold) & (cu_cm < threshold)
+    return claim_stats(true_deg, true_cm, converged & (cu_deg < threshold) & (cu_cm < threshold), threshold)
+
+
+def claim_stats(true_deg: np.ndarray, true_cm: np.ndarray, claimed: np.ndarray, threshold: float) -> dict[str, Any]:
+    """Precision and recall of the verdicts ``claimed`` (bool per sample) against "truly within threshold"."""
+    claimed = np.asarray(claimed, bool)
     truly = (true_deg < threshold) & (true_cm < threshold)
     tp = int(np.sum(claimed & truly))
     return {"samples": int(len(claimed)), "claimed_within": int(claimed.sum()), "truly_within": int(truly.sum()),
@@ -326,15 +387,112 @@ def _columns(rows: list[dict[str, Any]], prefix: str = "cu", min_overlap: float 
     return td, tc, cd, cc, conv
 
 
-def summarise(rows_by_scene: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
-    """All the numbers: overall, per kind and per scene, at both thresholds; paper-config agreement."""
+def row_evidence(r: dict[str, Any]):
+    """The ``StopEvidence`` a row holds (refined U_cu and rivals None where they were not measured)."""
+    from policy.camera_uncertainty import CameraUncertainty, RivalEvidence, StopEvidence
+
+    u = CameraUncertainty(_num(r["cu_deg"]), _num(r["cu_cm"]), bool(r["converged"]))
+    refined = (None if r["refined_deg"] is None else
+               CameraUncertainty(_num(r["refined_deg"]), _num(r["refined_cm"]), bool(r["refined_converged"])))
+    rivals = (None if r["rivals"] is None else tuple(
+        RivalEvidence(CameraUncertainty(_num(v["deg"]), _num(v["cm"]), bool(v["converged"])), float(v["overlap"]),
+                      _num(v["separation_deg"]), _num(v["separation_cm"])) for v in r["rivals"]))
+    return StopEvidence(u, float(r["overlap"]), float(r["source_overlap"]), refined, rivals)
+
+
+def named_rules() -> dict[str, Any]:
+    """The rules scored in every block: the paper's, the old overlap check, ours and its two halves."""
+    from policy.camera_uncertainty import AMBIGUITY_RULE, CHECKED_RULE, PAPER_RULE
+
+    return {"paper": PAPER_RULE, "checked": CHECKED_RULE, "ambiguity": AMBIGUITY_RULE,
+            "ambiguity_without_refine": dataclasses.replace(AMBIGUITY_RULE, refine=None),
+            "ambiguity_without_rivals": dataclasses.replace(AMBIGUITY_RULE, check_rivals=False)}
+
+
+def rule_claims(evidence: list[Any], rule: Any, threshold: float) -> np.ndarray:
+    """The rule's verdicts at ``threshold`` cm / deg (its overlap minimums and rival settings kept)."""
+    r = rule.with_thresholds(threshold, threshold)
+    return np.array([r.fires(e) for e in evidence], dtype=bool)
+
+
+# The rules scored on the train split to choose the new rule's settings (--grid)
+GRID_REFERENCE_OVERLAP = (0.0, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9)
+GRID_SOURCE_OVERLAP = (0.0, 0.5, 0.6, 0.7, 0.8, 0.9)
+GRID_RIVAL_FACTOR = (1.0, 2.0)
+
+
+def rule_grid(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Precision / recall, overall and per kind at both thresholds, of every rule of the grid."""
+    from policy.camera_uncertainty import REFINE_ICP, StopRule
+
+    evidence = [row_evidence(r) for r in rows]
+    td, tc = _columns(rows)[:2]
+    kinds = np.array([r["kind"] for r in rows])
+    out = []
+    for ro in GRID_REFERENCE_OVERLAP:
+        for so in GRID_SOURCE_OVERLAP:
+            for refine in (False, True):
+                for rivals, factor in [(False, 1.0)] + [(True, f) for f in GRID_RIVAL_FACTOR]:
+                    rule = StopRule(min_reference_overlap=ro, min_source_overlap=so,
+                                    refine=REFINE_ICP if refine else None, check_rivals=rivals, rival_factor=factor)
+                    entry: dict[str, Any] = {"min_reference_overlap": ro, "min_source_overlap": so,
+                                             "refine": refine, "check_rivals": rivals, "rival_factor": factor}
+                    for t in THRESHOLDS:
+                        c = rule_claims(evidence, rule, t)
+                        entry[f"{t:g}/{t:g}"] = {
+                            "overall": claim_stats(td, tc, c, t),
+                            **{k: claim_stats(td[kinds == k], tc[kinds == k], c[kinds == k], t) for k in KINDS}}
+                    out.append(entry)
+    return out
+
+
+# How the new rule's settings were chosen from the grid (train split only): the highest recall at 5/5 among
+# the rules whose 5/5 precision has a 95% Wilson lower bound of at least the target (issue #6: 94%); ties go
+# to the rule with fewer checks.
+CHOICE_TARGET_PRECISION = 0.94
+
+
+def wilson_lower(k: int, n: int, z: float = 1.96) -> float:
+    """Lower end of the Wilson score interval of a proportion k / n (0 for n = 0)."""
+    if n == 0:
+        return 0.0
+    p = k / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (centre - half) / (1 + z * z / n)
+
+
+def choose_from_grid(grid: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The grid entry CHOICE_TARGET_PRECISION's rule picks (None when no entry qualifies)."""
+    def lower(e: dict[str, Any]) -> float:
+        s = e["5/5"]["overall"]
+        return wilson_lower(s["claimed_and_truly_within"], s["claimed_within"])
+
+    ok = [e for e in grid if lower(e) >= CHOICE_TARGET_PRECISION]
+    if not ok:
+        return None
+    checks = lambda e: (int(e["refine"]) + int(e["check_rivals"]), e["min_reference_overlap"] + e["min_source_overlap"],
+                        e["rival_factor"])  # noqa: E731
+    best = max(ok, key=lambda e: (e["5/5"]["overall"]["recall"] or 0.0, tuple(-v for v in checks(e))))
+    return {"criterion": f"highest 5/5 recall with a 95% Wilson lower bound of 5/5 precision >= "
+                         f"{CHOICE_TARGET_PRECISION}", "qualifying": len(ok), "lower_bound": lower(best),
+            "chosen": best}
+
+
+def summarise(rows_by_scene: dict[str, list[dict[str, Any]]], grid: bool = False) -> dict[str, Any]:
+    """All the numbers: overall, per kind and per scene, at both thresholds, for the paper's rule, the
+    overlap checks and the named rules; paper-config agreement; with ``grid`` the tuning grid too."""
     all_rows = [r for rows in rows_by_scene.values() for r in rows]
+    rules = named_rules()
 
     def block(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if not rows:
             return {"samples": 0}
         td, tc, cd, cc, conv = _columns(rows)
         out: dict[str, Any] = {f"{t:g}/{t:g}": verdict_stats(td, tc, cd, cc, conv, t) for t in THRESHOLDS}
+        evidence = [row_evidence(r) for r in rows]
+        out["rules"] = {name: {f"{t:g}/{t:g}": claim_stats(td, tc, rule_claims(evidence, rule, t), t)
+                               for t in THRESHOLDS} for name, rule in rules.items()}
         out["with_overlap_check"] = {
             f"{g:g}": {f"{t:g}/{t:g}": verdict_stats(*_columns(rows, min_overlap=g), t) for t in THRESHOLDS}
             for g in OVERLAP_GATES}
@@ -353,6 +511,10 @@ def summarise(rows_by_scene: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     ms = np.array([r["ms"] for r in all_rows if math.isfinite(_num(r["true_deg"]))])  # U_cu was computed
     summary["ms_per_cu"] = ({"median": float(np.median(ms)), "p90": float(np.percentile(ms, 90))}
                             if len(ms) else None)
+    summary["extra_evidence"] = extra_cost(all_rows, rules["ambiguity"])
+    if grid:
+        summary["rule_grid"] = rule_grid(all_rows)
+        summary["grid_choice"] = choose_from_grid(summary["rule_grid"])
     paired = [r for r in all_rows if r["paper_deg"] is not None]
     if paired:
         td, tc, cd, cc, conv = _columns(paired)
@@ -373,6 +535,26 @@ def summarise(rows_by_scene: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
                              "ratio": float(np.median(pms) / np.median(oms))}
         summary["paper_config_comparison"] = comp
     return summary
+
+
+def extra_cost(rows: list[dict[str, Any]], rule: Any, threshold: float = 5.0) -> dict[str, Any]:
+    """How often ``rule`` needs its extra evidence at ``threshold`` (its candidates) and what that cost.
+
+    The analysis checks every rival; the environment stops at the first that refuses, so its rival
+    cost is at most this.
+    """
+    r = rule.with_thresholds(threshold, threshold)
+    cand = [row for row in rows if r.candidate(row_evidence(row))]
+    out: dict[str, Any] = {"samples": len(rows), "threshold": threshold, "candidates": len(cand),
+                           "candidate_share": len(cand) / len(rows) if rows else None}
+    if cand:
+        refine = np.array([row["refine_ms"] for row in cand], dtype=np.float64)
+        rivals = np.array([row["rivals_ms"] for row in cand], dtype=np.float64)
+        out.update(refine_ms_median=float(np.median(refine)), rivals_ms_median=float(np.median(rivals)),
+                   extra_ms_median=float(np.median(refine + rivals)),
+                   extra_ms_p90=float(np.percentile(refine + rivals, 90)),
+                   rivals_per_candidate_mean=float(np.mean([len(row["rivals"]) for row in cand])))
+    return out
 
 
 # ------------------------------------------------------------------ the figure
@@ -406,13 +588,23 @@ def plot_histograms(rows: list[dict[str, Any]], path: Path, limit: float = 30.0)
         ax.set_ylabel(f"U_cu {name}")
         ax.set_title(name)
         fig.colorbar(im, ax=ax, label="samples")
-    from policy.camera_uncertainty import CHECKED_ICP
-
-    s = verdict_stats(td, tc, cd, cc, conv, 5.0)
-    g = verdict_stats(*_columns(rows, min_overlap=CHECKED_ICP.min_reference_overlap), 5.0)
-    fig.suptitle(f"Camera uncertainty vs true error: {int(ok.sum())} samples with an estimate; precision at 5/5: "
-                 f"{_pct(s['precision'])} ({s['claimed_and_truly_within']}/{s['claimed_within']}), with the overlap "
-                 f"check {_pct(g['precision'])} ({g['claimed_and_truly_within']}/{g['claimed_within']})")
+    evidence = [row_evidence(r) for r in rows]
+    # Where the paper's rule stops but ours refuses (in the stop rule's panel): what the new checks removed.
+    paper, ours = (rule_claims(evidence, named_rules()[n], 5.0)[ok] for n in ("paper", "ambiguity"))
+    truth, est = panels[2][1], panels[2][2]
+    refused = paper & ~ours
+    axes[2].scatter(np.clip(truth[refused], 0, limit - 1e-6), np.clip(est[refused], 0, limit - 1e-6), s=9,
+                    marker="x", color="orange", lw=0.8,
+                    label=f"paper's rule stops, ours refuses ({int(refused.sum())})")
+    axes[2].legend(loc="upper left", fontsize=8)
+    parts = []
+    for name, rule in named_rules().items():
+        if name in ("paper", "checked", "ambiguity"):
+            s = claim_stats(td, tc, rule_claims(evidence, rule, 5.0), 5.0)
+            parts.append(f"{name} {_pct(s['precision'])} ({s['claimed_and_truly_within']}/{s['claimed_within']}, "
+                         f"recall {_pct(s['recall'])})")
+    fig.suptitle(f"Camera uncertainty vs true error: {int(ok.sum())} samples with an estimate ({len(rows)} drawn)."
+                 f"\nPrecision of the stop rule at 5/5: " + ", ".join(parts))
     with fileio.atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
@@ -426,13 +618,15 @@ def _pct(v: float | None) -> str:
 
 
 def run_analysis(datasets: list[Path], n_samples: int, out: Path, settings: AnalysisSettings = AnalysisSettings(),
-                 workers: int = 1, scenes: list[Path] | None = None) -> dict[str, Any]:
+                 workers: int = 1, scenes: list[Path] | None = None, split: str = "test",
+                 grid: bool = False, tuning: Path | None = None) -> dict[str, Any]:
     """Draw (or reuse) the samples, write ``stop_rule.json`` and the figure; returns the summary."""
     from tqdm import tqdm
 
-    scenes = scenes if scenes is not None else test_scenes(datasets)
+    scenes = scenes if scenes is not None else test_scenes(datasets, split)
     if not scenes:
-        raise FileNotFoundError(f"no complete test scene with a scene model and relocaliser in {list(map(str, datasets))}")
+        raise FileNotFoundError(f"no complete {split} scene with a scene model and relocaliser in "
+                                f"{list(map(str, datasets))}")
     if n_samples < 1 or settings.chunk < 1 or settings.paper_every < 0:
         raise ValueError("need --samples >= 1, --chunk >= 1 and --paper-every >= 0")
     allocation = allocate(n_samples, scenes)
@@ -463,12 +657,14 @@ def run_analysis(datasets: list[Path], n_samples: int, out: Path, settings: Anal
         rows = [r for c in range(math.ceil(n / settings.chunk))
                 for r in read_chunk(chunk_path(out, root.name, c), settings) if r["index"] < n]
         rows_by_scene[root.name] = rows
-    summary = summarise(rows_by_scene)
-    from policy.camera_uncertainty import CHECKED_ICP, DEFAULT_ICP, PAPER_ICP
+    summary = summarise(rows_by_scene, grid)
+    from policy.camera_uncertainty import CHECKED_ICP, DEFAULT_ICP, PAPER_ICP, REFINE_ICP
 
-    summary["settings"] = {"samples": n_samples, "scenes": [str(s) for s in scenes], "allocation": allocation,
-                           "seed": settings.seed, "paper_every": settings.paper_every,
+    summary["settings"] = {"samples": n_samples, "split": split, "scenes": [str(s) for s in scenes],
+                           "allocation": allocation, "seed": settings.seed, "paper_every": settings.paper_every,
                            "icp": dataclasses.asdict(DEFAULT_ICP), "paper_icp": dataclasses.asdict(PAPER_ICP),
+                           "refine_icp": dataclasses.asdict(REFINE_ICP), "extra_below": EXTRA_BELOW,
+                           "rules": {k: _json_safe(dataclasses.asdict(v)) for k, v in named_rules().items()},
                            "checked_icp_min_reference_overlap": CHECKED_ICP.min_reference_overlap,
                            "overlap_gates": list(OVERLAP_GATES),
                            "kinds": list(KINDS), "perturbation_max_cm_deg": [SMALL_PERTURBATION, LARGE_PERTURBATION],
@@ -476,6 +672,10 @@ def run_analysis(datasets: list[Path], n_samples: int, out: Path, settings: Anal
                                              "claimed_within": 2509, "samples": 4500},
                                      "20/20": {"precision": 0.8357, "claimed_and_truly_within": 3220,
                                                "claimed_within": 3853}}}
+    if tuning is not None:
+        # The train-split run the rules' settings were chosen on, kept beside the test numbers (its per-scene
+        # blocks left out).
+        summary["train_tuning"] = {k: v for k, v in fileio.read_json(tuning).items() if k != "by_scene"}
     fileio.write_json(out / "stop_rule.json", _json_safe(summary))
     plot_histograms([r for rows in rows_by_scene.values() for r in rows], out / "stop_rule_histogram.png")
     return summary
@@ -492,10 +692,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paper-every", type=int, default=AnalysisSettings.paper_every,
                         help="also compute U_cu with the paper's configuration on every n-th sample (0: never)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--split", default="test", help="scenes of this split (choose thresholds on 'train')")
+    parser.add_argument("--grid", action="store_true", help="also score the tuning grid of rules (rule_grid)")
+    parser.add_argument("--tuning", type=Path, default=None,
+                        help="stop_rule.json of the train-split run, copied into this one's as train_tuning")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     settings = AnalysisSettings(seed=args.seed, chunk=args.chunk, paper_every=args.paper_every)
-    summary = run_analysis(args.data, args.samples, args.out, settings, args.workers)
+    summary = run_analysis(args.data, args.samples, args.out, settings, args.workers, split=args.split,
+                           grid=args.grid, tuning=args.tuning)
     for name, block in [("all", summary["overall"])] + list(summary["by_kind"].items()):
         for t in THRESHOLDS:
             s = block.get(f"{t:g}/{t:g}")
@@ -503,15 +708,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:12s} {t:g}/{t:g}: precision {_pct(s['precision'])} "
                       f"({s['claimed_and_truly_within']}/{s['claimed_within']}), recall {_pct(s['recall'])} "
                       f"({s['claimed_and_truly_within']}/{s['truly_within']}), {s['samples']} samples")
-    from policy.camera_uncertainty import CHECKED_ICP
-
-    gate = f"{CHECKED_ICP.min_reference_overlap:g}"
-    for name, block in [("all", summary["overall"])] + list(summary["by_kind"].items()):
-        for t in THRESHOLDS:
-            s = block.get("with_overlap_check", {}).get(gate, {}).get(f"{t:g}/{t:g}")
-            if s:
-                print(f"{name:12s} {t:g}/{t:g} with overlap >= {gate}: precision {_pct(s['precision'])} "
-                      f"({s['claimed_and_truly_within']}/{s['claimed_within']}), recall {_pct(s['recall'])}")
+    for rule in named_rules():
+        for name, block in [("all", summary["overall"])] + list(summary["by_kind"].items()):
+            for t in THRESHOLDS:
+                s = block.get("rules", {}).get(rule, {}).get(f"{t:g}/{t:g}")
+                if s:
+                    print(f"{rule:25s} {name:12s} {t:g}/{t:g}: precision {_pct(s['precision'])} "
+                          f"({s['claimed_and_truly_within']}/{s['claimed_within']}), recall {_pct(s['recall'])}")
+    choice = summary.get("grid_choice")
+    if choice:
+        names = ("min_reference_overlap", "min_source_overlap", "refine", "check_rivals", "rival_factor")
+        print(f"grid choice ({choice['criterion']}): " + ", ".join(f"{k}={choice['chosen'][k]}" for k in names))
+    extra = summary["extra_evidence"]
+    print(f"extra evidence (ambiguity rule at 5/5): {extra['candidates']} candidates of {extra['samples']} samples, "
+          f"median {extra.get('extra_ms_median', math.nan):.1f} ms each")
     comp = summary.get("paper_config_comparison")
     if comp:
         print(f"paper config on {comp['samples']} samples: verdict agreement 5/5 "

@@ -93,7 +93,8 @@ def toy_lattice(toy: ToyScene, tmap: TraversableMap) -> uf.PoseLattice:
             n_h[i, j] = 1
             err_deg[i, j], err_cm[i, j] = 0.0, (0.0 if good else 100.0 * toy.wrong_offset_m)
             cu_deg[i, j], cu_cm[i, j] = toy.confident_cu if good else toy.wrong_cu
-    return uf.PoseLattice(pos, headings, s, hyps, n_h, err_deg, err_cm, cu_deg, cu_cm)
+    return uf.PoseLattice(pos, headings, s, hyps, n_h, err_deg, err_cm, cu_deg, cu_cm,
+                          stop=uf.single_hypothesis_stop_evidence(n_h, cu_deg, cu_cm))
 
 
 def write_toy_scene(root: Path | str, toy: ToyScene = ToyScene(), seed: int = 0) -> SceneLayout:

@@ -142,6 +142,7 @@ class SceneWorker:
         self.reloc = loaded.with_query_settings(query)
         self._examples = None
         self._icp = None
+        self._stop_checker = None
         self._wd: tuple[Path, Any, np.ndarray] | None = None
 
     @property
@@ -159,6 +160,17 @@ class SceneWorker:
 
             self._icp = CameraUncertaintyEstimator(self.scene_dir, self.intr)
         return self._icp
+
+    @property
+    def stop_checker(self):
+        """Measures the stop-rule evidence of candidates (refined U_cu, the other hypotheses' checks)."""
+        if self._stop_checker is None:
+            from policy.camera_uncertainty import (AMBIGUITY_RULE, REFINE_ICP, CameraUncertaintyEstimator,
+                                                   StopRuleChecker)
+
+            self._stop_checker = StopRuleChecker(AMBIGUITY_RULE, self.icp,
+                                                 CameraUncertaintyEstimator(self.scene_dir, self.intr, REFINE_ICP))
+        return self._stop_checker
 
     def wd_points(self, path: Path):
         from scipy.spatial import cKDTree
@@ -187,6 +199,7 @@ def _cd_task(task: dict) -> dict:
     err_cm = np.full((n, k), np.inf, np.float32)
     cu_deg = np.full((n, k), uf.CU_NONE, np.float32)
     cu_cm = np.full((n, k), uf.CU_NONE, np.float32)
+    stop = _empty_stop_evidence(n, k)
     seen_sum = np.zeros((n, k), np.float64)
     seen_cnt = np.zeros((n, k), np.int64)
     times = np.zeros(4)  # render, localise, icp, seen
@@ -209,14 +222,14 @@ def _cd_task(task: dict) -> dict:
             if found:
                 err_deg[i, j], err_cm[i, j] = pose_error(found[0].world_from_cam, pose)
                 try:
-                    cu = wk.icp(frame.color, frame.depth, found[0].world_from_cam)
+                    _stop_evidence(wk, frame, found, i, j, cu_deg, cu_cm, stop)
                 except np.linalg.LinAlgError:
                     # The estimator promises never to raise on a failed ICP; a singular system
                     # slipping through is a failed ICP all the same (100 / 100), and counted.
                     icp_errors += 1
-                else:
-                    cu_deg[i, j] = _clip_cu(cu.rotation_deg)
-                    cu_cm[i, j] = _clip_cu(cu.translation_cm)
+                    cu_deg[i, j] = cu_cm[i, j] = uf.CU_NONE
+                    for name, a in stop.items():
+                        a[i, j] = 0.0 if name.endswith("_overlap") and a.ndim == 2 else np.nan
             t3 = time.perf_counter()
             # The U_wd points this frame sees: within lambda_wd of a back-projected (true-pose) pixel.
             grid = (slice(SEEN_PIXEL_STEP // 2, None, SEEN_PIXEL_STEP),) * 2
@@ -233,10 +246,67 @@ def _cd_task(task: dict) -> dict:
                 seen_cnt[i, j] = len(hit)
             times += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
     out = dict(hypotheses=hyps, n_hypotheses=n_hyp, error_deg=err_deg, error_cm=err_cm, cu_deg=cu_deg, cu_cm=cu_cm,
-               seen_sum=seen_sum, seen_cnt=seen_cnt, times=times, items=np.asarray(task["nodes"], np.int64),
+               **{f"stop_{name}": a for name, a in stop.items()}, seen_sum=seen_sum, seen_cnt=seen_cnt, times=times,
+               items=np.asarray(task["nodes"], np.int64),
                icp_errors=np.array(icp_errors, np.int64))
     _write_npz(Path(task["cache"]), out)
     return {"cache": task["cache"], "frames": n * k, "times": times.tolist()}
+
+
+def _empty_stop_evidence(n: int, k: int) -> dict[str, np.ndarray]:
+    """``LatticeStopEvidence``'s arrays before anything is measured: overlaps 0, the rest NaN."""
+    r = uf.MAX_HYPOTHESES - 1
+    return {name: (np.zeros((n, k), np.float32) if name in ("reference_overlap", "source_overlap") else
+                   np.full((n, k, r) if name.startswith("rival_") else (n, k), np.nan, np.float32))
+            for name in uf.LatticeStopEvidence.ARRAYS}
+
+
+def _stop_evidence(wk: SceneWorker, frame, found: list, i: int, j: int, cu_deg: np.ndarray, cu_cm: np.ndarray,
+                   stop: dict[str, np.ndarray]) -> None:
+    """U_cu of hypothesis 0 into cu_deg / cu_cm [i, j], its overlaps, and for a stop candidate (U_cu below
+    STOP_EVIDENCE_BELOW) the refined U_cu and the other hypotheses' checks, into ``stop``."""
+    from policy.camera_uncertainty import STOP_EVIDENCE_BELOW
+
+    checker = wk.stop_checker
+    estimate = found[0].world_from_cam
+    reg = checker.estimator.register(frame.color, frame.depth, estimate)
+    cu = reg.uncertainty()
+    cu_deg[i, j] = _clip_cu(cu.rotation_deg)
+    cu_cm[i, j] = _clip_cu(cu.translation_cm)
+    stop["reference_overlap"][i, j] = reg.reference_overlap
+    stop["source_overlap"][i, j] = reg.source_overlap
+    # decided on the stored (float32) values, as check_lattice decides where evidence must be
+    if not (cu_deg[i, j] < STOP_EVIDENCE_BELOW and cu_cm[i, j] < STOP_EVIDENCE_BELOW):
+        return
+    refined, rivals = checker.extra(frame.color, frame.depth, estimate, reg, [h.world_from_cam for h in found[1:]])
+    stop["refined_deg"][i, j] = _clip_cu(refined.rotation_deg)
+    stop["refined_cm"][i, j] = _clip_cu(refined.translation_cm)
+    for r, rival in enumerate(rivals):
+        stop["rival_deg"][i, j, r] = _clip_cu(rival.uncertainty.rotation_deg)
+        stop["rival_cm"][i, j, r] = _clip_cu(rival.uncertainty.translation_cm)
+        stop["rival_overlap"][i, j, r] = rival.reference_overlap
+        stop["rival_separation_deg"][i, j, r] = rival.separation_deg
+        stop["rival_separation_cm"][i, j, r] = rival.separation_cm
+
+
+def lattice_stop_rules(lat: uf.PoseLattice, success: np.ndarray) -> dict[str, Any] | None:
+    """Share of frames each stop rule of ``STOP_RULES`` stops on (5 / 5), its precision and recall against
+    ``success`` (N, K); None for a lattice without stop-rule evidence."""
+    from policy.camera_uncertainty import STOP_RULES, CameraUncertainty, lattice_stop_evidence
+
+    if lat.stop is None:
+        return None
+    out = {}
+    for name, rule in STOP_RULES.items():
+        fires = np.zeros(success.shape, bool)
+        for i, j in np.argwhere(lat.n_hypotheses > 0):
+            d, c = float(lat.cu_deg[i, j]), float(lat.cu_cm[i, j])
+            u = CameraUncertainty(d, c, max(d, c) < uf.CU_NONE)
+            fires[i, j] = rule.fires(lattice_stop_evidence(lat.stop, int(i), int(j), u))
+        out[name] = {"fraction": float(fires.mean()),
+                     "precision": float(success[fires].mean()) if fires.any() else None,
+                     "recall": float(fires[success].mean()) if success.any() else None}
+    return out
 
 
 def _clip_cu(value: float) -> float:
@@ -360,12 +430,15 @@ def world_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, in
 
 def lattice_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, intr: Intrinsics,
                      world_key: str) -> dict[str, Any]:
-    from policy.camera_uncertainty import DEFAULT_ICP
+    from policy.camera_uncertainty import DEFAULT_ICP, REFINE_ICP, STOP_EVIDENCE_BELOW
     from policy.relocaliser import FAST_QUERY
 
     return {"lattice_spacing_m": params.lattice_spacing_m, "n_cd": params.n_cd, "seed": [seed, params.seed_stream],
             "intrinsics": dataclasses.asdict(intr), "query": FAST_QUERY.to_dict(),
             "icp": _jsonable(dataclasses.asdict(DEFAULT_ICP)), "world_driven": world_key,
+            # the stop-rule evidence (lattice version 2): a lattice without it is rebuilt
+            "lattice_version": uf.LATTICE_VERSION, "refine_icp": _jsonable(dataclasses.asdict(REFINE_ICP)),
+            "stop_evidence_below": STOP_EVIDENCE_BELOW,
             "seen_pixel_step": SEEN_PIXEL_STEP,
             "inputs": _fingerprint({"relocaliser": layout.relocaliser, "mesh": layout.mesh.parent,
                                     "model_mesh": layout.scene_model / "mesh.ply",
@@ -493,7 +566,8 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
             "n_hypotheses": np.zeros((n, k), np.int8), "error_deg": np.full((n, k), np.inf, np.float32),
             "error_cm": np.full((n, k), np.inf, np.float32), "cu_deg": np.full((n, k), uf.CU_NONE, np.float32),
             "cu_cm": np.full((n, k), uf.CU_NONE, np.float32), "seen_sum": np.zeros((n, k)),
-            "seen_cnt": np.zeros((n, k), np.int64)}
+            "seen_cnt": np.zeros((n, k), np.int64),
+            **{f"stop_{name}": a for name, a in _empty_stop_evidence(n, k).items()}}
     filled = np.zeros(n, bool)
     times = np.zeros(4)
     icp_errors = 0
@@ -513,9 +587,13 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
     if not filled.all():
         raise RuntimeError(f"{folder}: {int((~filled).sum())} lattice nodes have no result")
     seen_mean = np.where(full["seen_cnt"] > 0, full["seen_sum"] / np.maximum(full["seen_cnt"], 1), np.nan)
+    from policy.camera_uncertainty import STOP_EVIDENCE_BELOW
+
+    stop = uf.LatticeStopEvidence(STOP_EVIDENCE_BELOW,
+                                  *(full[f"stop_{name}"] for name in uf.LatticeStopEvidence.ARRAYS))
     lat = uf.PoseLattice(positions, headings, float(params.lattice_spacing_m), full["hypotheses"],
                          full["n_hypotheses"], full["error_deg"], full["error_cm"], full["cu_deg"], full["cu_cm"],
-                         seen_mean.astype(np.float32))
+                         seen_mean.astype(np.float32), stop)
     frames = n * k
     meta = {"key": key, "settings": settings, "seconds": time.perf_counter() - t0, "frames": frames,
             "icp_errors": icp_errors,
@@ -736,7 +814,9 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
                     # The stop rule on the lattice: how often "ICP says within 5 cm / 5 deg" is true.
                     "icp_confident_fraction": float(confident.mean()),
                     "icp_confident_precision": float(success[confident].mean()) if confident.any() else None,
-                    "icp_recall": float(confident[success].mean()) if success.any() else None},
+                    "icp_recall": float(confident[success].mean()) if success.any() else None,
+                    # Every stop rule replayed from the stored evidence, as the cached environment does.
+                    "stop_rules": lattice_stop_rules(lat, success)},
         "camera_driven": {"u_cd_node_mean": float(u_node.mean()), "u_cd_cell_mean": float(u_map[free].mean()),
                           "easy_area_fraction": float((u_map[free] <= params.test_start_max_uncertainty).mean()),
                           "histogram": np.histogram(u_map[free], bins=np.linspace(0, 1, 6))[0].tolist()},

@@ -255,6 +255,11 @@ def test_stop_rule_analysis_command_writes_and_resumes(synthetic_scene, tmp_path
         s = summary["overall"][key]
         assert s["claimed_and_truly_within"] <= min(s["claimed_within"], s["truly_within"])
     assert summary["paper_config_comparison"]["samples"] == 2
+    rules = summary["overall"]["rules"]
+    assert rules["paper"]["5/5"] == summary["overall"]["5/5"]  # the same rule, decided by StopRule.fires
+    claimed = [rules[n]["5/5"]["claimed_within"] for n in ("paper", "checked", "ambiguity")]
+    assert claimed == sorted(claimed, reverse=True)  # each adds checks to the one before
+    assert summary["extra_evidence"]["candidates"] <= claimed[0]
     chunks = sorted((out / "rows" / synthetic_scene.name).glob("chunk-*.json"))
     assert len(chunks) == 2
     before = {p: p.read_bytes() for p in chunks}
@@ -264,3 +269,96 @@ def test_stop_rule_analysis_command_writes_and_resumes(synthetic_scene, tmp_path
     assert json.loads((out / "stop_rule.json").read_text())["overall"] == summary["overall"]
     with pytest.raises(FormatError, match="seed"):
         main(args + ["--seed", "1"])
+
+
+# ------------------------------------------------------------------ the stop rules beyond the paper's
+
+from policy.camera_uncertainty import (AMBIGUITY_RULE, PAPER_RULE, REFINE_ICP, STOP_RULES,  # noqa: E402
+                                       RivalEvidence, StopEvidence, StopRule, StopRuleChecker)
+
+TWIN_OFFSET_M = 10.0  # the twin room of the ambiguous model, along x
+
+
+def shifted(pose: np.ndarray, dx: float) -> np.ndarray:
+    out = pose.copy()
+    out[0, 3] += dx
+    return out
+
+
+@pytest.fixture(scope="module")
+def twin_model(synthetic_scene, tmp_path_factory):
+    """A scene model of two identical rooms, TWIN_OFFSET_M apart: the wrong room explains every frame."""
+    import open3d as o3d
+
+    from aclkit.scene_format import SceneLayout
+    from policy.scene_model import MESH_NAME
+
+    mesh = o3d.io.read_triangle_mesh(str(SceneLayout(synthetic_scene).scene_model / MESH_NAME))
+    twin = o3d.geometry.TriangleMesh(mesh)
+    twin.translate((TWIN_OFFSET_M, 0.0, 0.0))
+    root = tmp_path_factory.mktemp("twin")
+    model = SceneLayout(root).scene_model
+    model.mkdir(parents=True)
+    assert o3d.io.write_triangle_mesh(str(model / MESH_NAME), mesh + twin)
+    return root
+
+
+def test_ambiguity_rule_refuses_the_wrong_twin_and_fires_on_the_right_pose(twin_model, intr, observed):
+    truth, frame = observed
+    checker = StopRuleChecker.for_scene(twin_model, intr, AMBIGUITY_RULE)
+    paper = StopRuleChecker.for_scene(twin_model, intr, PAPER_RULE)
+    wrong = shifted(truth, TWIN_OFFSET_M)  # the twin room: 10 m off, the model there looks the same
+    assert pose_error(wrong, truth)[1] > 900
+    # The paper's rule fires on the wrong twin: the model rendered there aligns with the observation.
+    assert paper(frame.color, frame.depth, wrong).stop
+    # Ours: the relocaliser's other hypothesis (the right room) explains the frame as well -> ambiguous.
+    decision = checker(frame.color, frame.depth, wrong, [truth])
+    assert not decision.stop
+    rival = decision.evidence.rivals[0]
+    assert rival.uncertainty.confident() and rival.separation_cm > 900
+    # On the right pose with hypotheses that do not explain the frame otherwise (one the same pose a few cm
+    # off, which ICP corrects onto it; one turned 90 degrees, which does not align), it still fires.
+    near = moved(truth, 2.0, 3.0)
+    turned = truth @ np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
+    decision = checker(frame.color, frame.depth, truth, [near, turned])
+    assert decision.stop, decision
+    assert decision.evidence.refined is not None and decision.evidence.refined.confident()
+    seps = [r.separation_cm for r in decision.evidence.rivals]
+    assert seps[0] < 2.0  # the near hypothesis lands on the same pose: not a rival
+    # Both the twin and the truth proposed: the frame cannot tell them apart, neither is accepted.
+    assert not checker(frame.color, frame.depth, truth, [wrong]).stop
+    # The paper's rule and ours agree where there is nothing to refuse; a far-off estimate is no candidate.
+    far = checker(frame.color, frame.depth, moved(truth, 10.0, 20.0), [truth])
+    assert not far.stop and far.evidence.rivals is None and far.extra_ms == 0.0
+
+
+def _evidence(cm=1.0, deg=1.0, overlap=0.95, source=0.95, refined=(1.0, 1.0), rivals=()):
+    from policy.camera_uncertainty import CameraUncertainty
+
+    return StopEvidence(CameraUncertainty(deg, cm, True), overlap, source,
+                        None if refined is None else CameraUncertainty(refined[1], refined[0], True),
+                        None if rivals is None else tuple(
+                            RivalEvidence(CameraUncertainty(d, c, True), ov, sd, sc) for c, d, ov, sc, sd in rivals))
+
+
+def test_stop_rule_verdicts_from_evidence():
+    rule = StopRule(min_reference_overlap=0.8, refine=REFINE_ICP, check_rivals=True)
+    assert rule.fires(_evidence())
+    assert not rule.fires(_evidence(cm=5.0))  # strictly below lambda_cu
+    assert not rule.fires(_evidence(overlap=0.79))
+    assert not rule.fires(_evidence(refined=(5.2, 1.0)))  # the refined U_cu says outside
+    assert rule.fires(_evidence(rivals=[(1.0, 1.0, 0.9, 10.0, 10.0)]))  # a rival 10 cm / 10 deg away: the same pose
+    assert not rule.fires(_evidence(rivals=[(1.0, 1.0, 0.9, 25.0, 0.0)]))  # 25 cm away and as good: ambiguous
+    assert not rule.fires(_evidence(rivals=[(1.0, 1.0, 0.9, 0.0, 90.0)]))  # turned by 90 degrees
+    assert rule.fires(_evidence(rivals=[(1.0, 1.0, 0.5, 300.0, 90.0)]))  # a far rival failing the overlap check
+    assert rule.fires(_evidence(rivals=[(7.0, 1.0, 0.9, 300.0, 90.0)]))  # a far rival outside 5 cm
+    assert not dataclasses.replace(rule, rival_factor=2.0).fires(_evidence(rivals=[(7.0, 1.0, 0.9, 300.0, 90.0)]))
+    assert not StopRule(min_source_overlap=0.9).fires(_evidence(source=0.85))
+    assert PAPER_RULE.fires(_evidence(overlap=0.1, source=0.1, refined=None, rivals=None))
+    assert not PAPER_RULE.reads_evidence and AMBIGUITY_RULE.reads_evidence and STOP_RULES["ambiguity"] is AMBIGUITY_RULE
+    with pytest.raises(ValueError, match="refined"):
+        rule.fires(_evidence(refined=None))
+    with pytest.raises(ValueError, match="rivals"):
+        rule.fires(_evidence(rivals=None))
+    assert not rule.fires(_evidence(cm=30.0, refined=None, rivals=None))  # no candidate: nothing more needed
+    assert rule.with_thresholds(20.0, 20.0).fires(_evidence(cm=15.0, refined=(15.0, 1.0)))

@@ -333,3 +333,88 @@ def test_optional_terminal_rewards_for_true_and_false_stops(toy, tmp_path):
     env.reset(seed=0, options={"start": (2.0, 1.5, 0.0)})
     _, r, term, _, info = env.step(TURN_LEFT)
     assert term and not info["success"] and r == pytest.approx(-0.1 + 0.1 / 2 - 2.0)
+
+
+# ---------------------------------------------------------------- stop rules beyond the paper's
+
+
+def with_stop_evidence(toy_layout, root, rival_separation_cm: float):
+    """A copy of the toy scene whose lattice holds stop-rule evidence: every frame a candidate of the paper's
+    rule gets a second hypothesis 3 m away that passes the ICP check too, ``rival_separation_cm`` from it."""
+    import shutil
+
+    shutil.copytree(toy_layout.root, root)
+    lat = uf.read_lattice(root)
+    n, k = lat.n_hypotheses.shape
+    measured = (lat.cu_deg < 20) & (lat.cu_cm < 20)
+    rival = np.full((n, k, uf.MAX_HYPOTHESES - 1), np.nan, np.float32)
+    has = measured & (lat.n_hypotheses == 1)
+    lat.hypotheses[has, 1] = lat.hypotheses[has, 0]
+    lat.hypotheses[has, 1, 1, 3] += 3.0
+    lat.n_hypotheses[has] = 2
+    ones = np.ones((n, k), np.float32)
+
+    def rivals(value):
+        a = rival.copy()
+        a[has, 0] = value
+        return a
+
+    lat.stop = uf.LatticeStopEvidence(20.0, ones, ones.copy(), np.where(measured, lat.cu_deg, np.nan),
+                                      np.where(measured, lat.cu_cm, np.nan), rivals(1.0), rivals(1.0), rivals(0.95),
+                                      rivals(0.0), rivals(rival_separation_cm))
+    uf.write_lattice(root, lat, {"generator": "test_env.with_stop_evidence"})
+    return SceneLayout(root)
+
+
+def test_stop_rule_choice_in_cached_mode(toy, tmp_path):
+    start = {"start": (2.0, 1.5, -2 * HEADING)}  # two left turns reach the confident heading 0
+
+    def two_turns(layout, rule):
+        env = ActiveLocalizationEnv([layout.root], stop_rule=rule, **NO_NOISE)
+        env.reset(seed=0, options=start)
+        env.step(TURN_LEFT)
+        return env.step(TURN_LEFT)
+
+    # A lattice without stop-rule evidence (as version 1 wrote them): only the paper's rule can be replayed.
+    import dataclasses
+    import shutil
+
+    old = tmp_path / "old-lattice"
+    shutil.copytree(toy.root, old)
+    uf.write_lattice(old, dataclasses.replace(uf.read_lattice(old), stop=None), {"generator": "no evidence"})
+    with pytest.raises(FormatError, match="lattice.npz.*stop-rule evidence"):
+        ActiveLocalizationEnv([old], stop_rule="ambiguity")
+    _, _, term, _, info = two_turns(SceneLayout(old), "paper")
+    assert term and info["confident"]
+    ambiguous = with_stop_evidence(toy, tmp_path / "ambiguous", rival_separation_cm=300.0)
+    _, _, term, _, info = two_turns(ambiguous, "paper")
+    assert term and info["confident"] and info["n_hypotheses"] == 2
+    _, _, term, _, info = two_turns(ambiguous, "ambiguity")  # a rival 3 m away explains the frame as well
+    assert not term and not info["confident"] and info["cu_cm"] == 1.0
+    same_pose = with_stop_evidence(toy, tmp_path / "same-pose", rival_separation_cm=3.0)
+    _, _, term, _, info = two_turns(same_pose, "ambiguity")  # the other hypothesis lands on the same pose
+    assert term and info["confident"] and info["success"]
+    _, _, term, _, _ = two_turns(same_pose, "checked")  # overlaps of 1: the overlap check passes
+    assert term
+    with pytest.raises(ValueError, match="stop_rule"):
+        EnvConfig(stop_rule="magic")
+    with pytest.raises(FormatError, match="measured below 20"):
+        ActiveLocalizationEnv([same_pose.root], stop_rule="ambiguity", stop_cm=25.0)
+
+
+def test_stop_rule_names_match_the_rules():
+    from policy import camera_uncertainty as cu
+    from policy.env import STOP_RULES
+
+    assert set(STOP_RULES) == set(cu.STOP_RULES)
+
+
+def test_ambiguity_rule_in_live_mode(live_scene):
+    kw = dict(mode="live", n_points=256, start_retries=0)
+    facing_texture = {"start": (1.5, 1.5, math.pi / 2)}
+    paper = run_episode(ActiveLocalizationEnv([live_scene.root], **kw), 3, [TURN_LEFT, TURN_RIGHT], facing_texture)
+    ours = run_episode(ActiveLocalizationEnv([live_scene.root], stop_rule="ambiguity", **kw), 3,
+                       [TURN_LEFT, TURN_RIGHT], facing_texture)
+    for (_, _, a), (_, _, b) in zip(paper, ours):  # same estimates and U_cu; ours confident only where the paper's is
+        assert a["n_hypotheses"] == b["n_hypotheses"] and (a["cu_cm"], a["cu_deg"]) == (b["cu_cm"], b["cu_deg"])
+        assert b["confident"] <= a["confident"]

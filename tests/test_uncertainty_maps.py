@@ -88,6 +88,16 @@ def test_camera_driven_map_follows_the_lattice(built, scene):
     assert lat.nearest(*lat.positions[i], lat.headings[j] + math.radians(10)) == (i, j)
     assert np.all(np.isinf(lat.error_cm[lat.n_hypotheses == 0])) and np.all(lat.cu_cm[lat.n_hypotheses == 0] == 100)
     assert built["lattice"]["frames"] == lat.n_nodes * k
+    # The stop-rule evidence (lattice version 2): refined U_cu and rivals exactly for the candidates (the
+    # reader's check), overlaps of a correct estimate high, the refined U_cu of one close to its U_cu.
+    st = lat.stop
+    assert st is not None and uf.read_lattice_meta(scene)["version"] == 2
+    good = (lat.cu_cm < 5) & (lat.cu_deg < 5) & (lat.error_cm < 5) & (lat.error_deg < 5)
+    assert good.any() and np.median(st.reference_overlap[good]) > 0.8
+    assert np.median(np.abs(st.refined_cm[good] - lat.cu_cm[good])) < 2.0
+    rules = built["lattice"]["stop_rules"]  # replayed from the evidence: ours stops on a subset of the paper's
+    assert rules["ambiguity"]["fraction"] <= rules["checked"]["fraction"] <= rules["paper"]["fraction"]
+    assert rules["paper"]["fraction"] == pytest.approx(built["lattice"]["icp_confident_fraction"])
     for name in ("camera_driven.png", "world_driven.png", "agreement.png", "info.json"):
         assert (scene / "uncertainty" / name).stat().st_size > 0
     assert not list((scene / "uncertainty").glob(".*")), "work-item caches must be gone after a finished stage"
@@ -321,3 +331,48 @@ def test_format_round_trip_and_damaged_files(tmp_path):
     rejects(ts, uf.read_test_starts, "line 3")
     ts.unlink()
     rejects(ts, uf.read_test_starts, "not found")
+
+
+def _tiny_stop_evidence(lat: uf.PoseLattice) -> uf.LatticeStopEvidence:
+    """Evidence for ``_tiny_lattice``: frame (1, 1) has a second hypothesis checked as a rival."""
+    n, k = lat.n_hypotheses.shape
+    lat.hypotheses[1, 1, 1] = np.eye(4, dtype=np.float32)
+    lat.n_hypotheses[1, 1] = 2
+    measured = (lat.cu_deg < 20) & (lat.cu_cm < 20)
+    rival = np.full((n, k, uf.MAX_HYPOTHESES - 1), np.nan, np.float32)
+    rival[1, 1, 0] = 3.0
+    sep = rival.copy()
+    sep[1, 1, 0] = np.inf  # its ICP failed: no corrected pose
+    ov = np.full((n, k), 0.9, np.float32)
+    ov[0, 0] = 0.0
+    return uf.LatticeStopEvidence(20.0, ov, ov.copy(), np.where(measured, 2.5, np.nan).astype(np.float32),
+                                  np.where(measured, 2.5, np.nan).astype(np.float32), rival, rival.copy(),
+                                  np.where(np.isnan(rival), np.nan, 0.5).astype(np.float32), sep, sep.copy())
+
+
+def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch):
+    lat = _tiny_lattice()
+    lat.stop = _tiny_stop_evidence(lat)
+    uf.write_lattice(tmp_path, lat, {"key": "x"})
+    back = uf.read_lattice(tmp_path)
+    assert uf.read_lattice_meta(tmp_path)["version"] == uf.LATTICE_VERSION == 2
+    assert back.stop is not None and back.stop.measured_below == 20.0
+    for name in uf.LatticeStopEvidence.ARRAYS:
+        np.testing.assert_array_equal(getattr(back.stop, name), getattr(lat.stop, name))
+    # Evidence where hypothesis 0 was no candidate (or missing where it was) is refused.
+    bad = dataclasses.replace(lat.stop, refined_deg=np.full((3, 4), 2.5, np.float32))
+    with pytest.raises(FormatError, match="stop_refined_deg"):
+        uf.write_lattice(tmp_path, dataclasses.replace(lat, stop=bad), {})
+    rival = lat.stop.rival_cm.copy()
+    rival[2, 2, 0] = 1.0  # frame (2, 2) has one hypothesis: no rival to have been checked
+    with pytest.raises(FormatError, match="stop_rival_cm"):
+        uf.write_lattice(tmp_path, dataclasses.replace(lat, stop=dataclasses.replace(lat.stop, rival_cm=rival)), {})
+    # A version-1 lattice (no evidence) still reads, without evidence; an unknown version is named.
+    monkeypatch.setattr(uf, "LATTICE_VERSION", 1)
+    uf.write_lattice(tmp_path, _tiny_lattice(), {"key": "old"})
+    assert uf.read_lattice(tmp_path).stop is None
+    monkeypatch.setattr(uf, "LATTICE_VERSION", 3)
+    uf.write_lattice(tmp_path, _tiny_lattice(), {"key": "future"})
+    with pytest.raises(FormatError, match="version 3") as e:
+        uf.read_lattice(tmp_path)
+    assert e.value.path == uf.lattice_path(tmp_path)
