@@ -175,9 +175,12 @@ def plan_trajectory(tmap: TraversableMap, params: ScanParams, rng: np.random.Gen
         xy = np.where(ok[:, None], smooth, xy)  # never smooth a point into an obstacle
 
     # Walking direction (yaw convention: forward = (-sin yaw, cos yaw)).
-    d = np.gradient(xy, axis=0)
-    walk_yaw = np.unwrap(np.arctan2(-d[:, 0], d[:, 1] + 1e-12))
-    walk_yaw = ndimage.gaussian_filter1d(walk_yaw, max(1.0, 0.2 / params.sample_step_m), mode="nearest")
+    if len(xy) < 2:  # a single viewpoint and no walk (a very small room): the operator only looks around
+        walk_yaw = np.full(1, rng.uniform(-math.pi, math.pi))
+    else:
+        d = np.gradient(xy, axis=0)
+        walk_yaw = np.unwrap(np.arctan2(-d[:, 0], d[:, 1] + 1e-12))
+        walk_yaw = ndimage.gaussian_filter1d(walk_yaw, max(1.0, 0.2 / params.sample_step_m), mode="nearest")
     phase = rng.uniform(0, 2 * math.pi)
     sweep = math.radians(params.sweep_amplitude_deg) * np.sin(2 * math.pi * s / params.sweep_period_m + phase)
 

@@ -89,6 +89,15 @@ def test_standing_height():
     np.testing.assert_allclose(traj.positions[:, 2], 1.5)
 
 
+def test_a_room_with_a_single_viewpoint_gives_a_look_around_not_a_crash():
+    free = np.zeros((20, 20), bool)
+    free[8:12, 8:12] = True  # 20 cm x 20 cm of floor: one viewpoint, no walk
+    params = ScanParams()
+    traj = plan_trajectory(TraversableMap(free, RES, (0.0, 0.0)), params, np.random.default_rng(0))
+    assert np.ptp(traj.positions[:, :2], axis=0).max() < 0.2  # stands (almost) still
+    assert len(traj.positions) > 1 and np.ptp(traj.yaw) > math.radians(params.look_around_deg) / 2
+
+
 def test_seen_by_handles_frustum_range_and_occlusion():
     intr = Intrinsics(40, 30, 30.0, 30.0, 20.0, 15.0)
     pose = world_from_cam_planar(PlanarPose(0.0, 0.0, 0.0))  # looks along +y from (0, 0, 1)
