@@ -109,7 +109,9 @@ class RenderParams:
     height: int = 480
     focal_px: float = 480.0
     # Measured (benchmarks/results/basis_render.json, 640x480, 2 cores): 2 spp + FAST prefilter 2.8 s per
-    # frame, keeping 73% of the SIFT matches a 64-spp render repeats; 4 spp + ACCURATE ~7.5 s, 86%.
+    # frame, keeping 73% of the SIFT matches a 64-spp render repeats; 4 spp + ACCURATE ~7.5 s, 86%. What
+    # matters, relocalisation accuracy, is the 64-spp reference's within noise (-1.6 points, 95% interval
+    # [-8.8, +5.0]; benchmarks/results/basis_relocalisation.json).
     samples: int = 2
     adaptive_threshold: float = 0.05
     denoise: bool = True  # OpenImageDenoise with albedo and normal guides
