@@ -184,6 +184,11 @@ STAGE_VERSIONS: dict[str, int] = {
 }
 
 
+def scene_manifest_record(stages: Sequence[str]) -> dict:
+    """What a complete scene's manifest says of how it was built (besides its files' checksums)."""
+    return {"stages": list(stages), "stage_versions": {s: STAGE_VERSIONS[s] for s in stages}}
+
+
 def stage_function(stage: str) -> StageFn:
     fn = SCENE_STAGES[stage]
     if isinstance(fn, str):
@@ -256,7 +261,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         _marker(work, stage).touch()
     for stage in finished:
         _marker(work, stage).unlink()
-    write_manifest(work, {"stages": finished, "stage_versions": {s: STAGE_VERSIONS[s] for s in finished}})
+    write_manifest(work, scene_manifest_record(finished))
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
 

@@ -13,7 +13,7 @@ Folders follow ``aclkit.build`` exactly, so the two resume each other's work:
   apart, so iterating on knobs never clashes with a dataset in ``<out>``);
 * a scene is built in ``scenes/.<scene_id>.partial`` there, with the
   ``.stage-<stage>.done`` markers of ``aclkit.build``;
-* Export runs every remaining stage, writes the manifest (``{"stages": [...]}``,
+* Export runs every remaining stage, writes the manifest (``aclkit.build.scene_manifest_record``,
   as ``make dataset`` does) and only then renames the folder to
   ``<out>/scenes/<scene_id>``, beside the ``recipe.yaml`` and ``splits.yaml``
   that ``make dataset`` writes. A cancelled or failed job therefore never
@@ -76,10 +76,11 @@ def stages_through(last: str) -> list[str]:
 
 
 def recorded_stages(scene_dir: Path) -> list[str]:
-    """Stages a complete scene folder was built with (its manifest's record)."""
-    from aclkit.build import recorded_stages as recorded
+    """Stages a complete scene folder was built with (its manifest's record), up to the first one an older
+    stage version built: that one and the later ones count as not done, as for ``make dataset``."""
+    from aclkit.build import current_stages
 
-    return recorded(scene_dir)
+    return current_stages(scene_dir)
 
 
 def writable_folder(path: Path) -> Path:
@@ -425,7 +426,7 @@ def export_scene(ws: Workspace, wanted: list[str]) -> str:
     already in ``<out>`` is an error), and the dataset manifest when every
     scene of the recipe is complete, as ``build_dataset`` does.
     """
-    from aclkit.build import write_dataset_skeleton
+    from aclkit.build import scene_manifest_record, write_dataset_skeleton
     from aclkit.recipe import scene_specs
 
     specs = write_dataset_skeleton(ws.recipe, ws.out)
@@ -439,7 +440,7 @@ def export_scene(ws: Workspace, wanted: list[str]) -> str:
     clean_temporaries(work)
     for s in stages:
         marker(work, s).unlink()
-    write_manifest(work, {"stages": stages})
+    write_manifest(work, scene_manifest_record(stages))
     final.parent.mkdir(parents=True, exist_ok=True)
     old = final.with_name(f".{final.name}.replaced")
     if final.exists():  # incomplete or damaged (a complete one returned above): make dataset rebuilds it too
