@@ -67,6 +67,10 @@ def ray_head(tmp_path_factory):
     """A Ray head on loopback, started the way a user starts a cluster's head node."""
     port = _free_port()
     tmp = tmp_path_factory.mktemp("ray")
+    # One authentication mode for head and client: a local ray.init() (e.g. the scale-out benchmark) leaves a
+    # token in ~/.ray that a later `ray start` picks up while this process' client would not send it.
+    auth = pytest.MonkeyPatch()
+    auth.setenv("RAY_AUTH_MODE", "disabled")
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     ray_cli = Path(sys.executable).with_name("ray")
     subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
@@ -74,6 +78,7 @@ def ray_head(tmp_path_factory):
                    check=True, capture_output=True, env=env, timeout=120)
     yield f"127.0.0.1:{port}"
     subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, env=env, timeout=120)
+    auth.undo()
 
 
 def _kill_first_scene_worker(stop: threading.Event, killed: list[int]) -> None:
