@@ -75,14 +75,6 @@ def stages_through(last: str) -> list[str]:
     return stages[: stages.index(last) + 1]
 
 
-def recorded_stages(scene_dir: Path) -> list[str]:
-    """Stages a complete scene folder was built with (its manifest's record), up to the first one an older
-    stage version built: that one and the later ones count as not done, as for ``make dataset``."""
-    from aclkit.build import current_stages
-
-    return current_stages(scene_dir)
-
-
 def writable_folder(path: Path) -> Path:
     """Create ``path`` if needed and check that files can be written there; OSError naming it if not."""
     try:
@@ -150,7 +142,9 @@ class Workspace:
     def done(self) -> list[str]:
         """Stages already finished for this scene (in the exported folder, else in the work folder)."""
         if self.exported_complete():
-            return recorded_stages(self.exported)
+            from aclkit.build import current_stages  # outdated stage versions count as not done
+
+            return current_stages(self.exported)
         return [s for s in scene_stages() if marker(self.work, s).exists()]
 
     def scene_dir(self) -> Path | None:
@@ -172,7 +166,9 @@ class Workspace:
         """
         if not self.exported_complete():
             return False
-        done = recorded_stages(self.exported)
+        from aclkit.build import current_stages
+
+        done = current_stages(self.exported)
         if set(wanted) <= set(done):
             return False
         from aclkit.scene_format import invalidate
