@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import IO, Any, Iterator
 
@@ -107,6 +108,43 @@ def read_json(path: Path | str) -> Any:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise FormatError(path, f"invalid JSON: {e}") from e
+
+
+def write_npz(path: Path | str, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
+    """An ``.npz`` archive written whole or not at all (a temporary file renamed into place)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+
+
+@contextlib.contextmanager
+def read_npz(path: Path | str, what: str, missing_hint: str = "") -> Iterator[Any]:
+    """Open an ``.npz`` archive (no pickles) for the ``with`` block.
+
+    A missing, truncated or incomplete file, a missing array or a value the
+    block cannot convert is a FormatError naming the file and ``what`` it should
+    hold; a FormatError raised in the block passes through unchanged.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, f"{what} not found" + (f" ({missing_hint})" if missing_hint else ""))
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            yield z
+    except FormatError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        raise FormatError(path, f"unreadable {what}: {e}") from e
+
+
+def npz_meta(z: Any, path: Path | str, fmt: str, versions: tuple[int, ...], what: str) -> dict[str, Any]:
+    """The archive's JSON ``meta`` record, checked to be format ``fmt`` at one of ``versions``."""
+    meta = json.loads(str(z["meta"]))
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        raise FormatError(path, f"not {what} (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
+    if meta.get("version") not in versions:
+        raise FormatError(path, f"{what} format version {meta.get('version')}, this reader knows {list(versions)}")
+    return meta
 
 
 def sha256_file(path: Path | str, chunk: int = 1 << 20) -> str:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -262,9 +261,7 @@ def write_lattice(scene_dir: Path | str, lat: PoseLattice, meta: dict[str, Any])
     if lat.stop is not None:
         arrays["stop_measured_below"] = np.array(float(lat.stop.measured_below))
         arrays.update({f"stop_{name}": getattr(lat.stop, name) for name in LatticeStopEvidence.ARRAYS})
-    with fileio.atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+    fileio.write_npz(path, arrays, compressed=True)
     return path
 
 
@@ -279,27 +276,15 @@ def read_lattice(scene_dir: Path | str) -> PoseLattice:
 
 
 def _load_lattice(path: Path) -> tuple[PoseLattice, dict[str, Any]]:
-    if not path.is_file():
-        raise FormatError(path, "pose lattice not found (run the dataset's uncertainty stage)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            if meta.get("format") != LATTICE_FORMAT:
-                raise FormatError(path, f"not a pose lattice (format {meta.get('format')!r})")
-            if meta.get("version") not in READABLE_LATTICE_VERSIONS:
-                raise FormatError(path, f"pose lattice version {meta.get('version')}, "
-                                        f"this reader knows {list(READABLE_LATTICE_VERSIONS)}")
-            stop = None
-            if "stop_measured_below" in z.files:
-                stop = LatticeStopEvidence(float(z["stop_measured_below"]),
-                                           *(z[f"stop_{name}"] for name in LatticeStopEvidence.ARRAYS))
-            lat = PoseLattice(z["positions"], z["headings"], float(z["spacing_m"]), z["hypotheses"],
-                              z["n_hypotheses"], z["error_deg"], z["error_cm"], z["cu_deg"], z["cu_cm"],
-                              z["seen_wd_mean"] if "seen_wd_mean" in z.files else None, stop)
-    except FormatError:
-        raise
-    except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
-        raise FormatError(path, f"unreadable pose lattice: {e}") from e
+    with fileio.read_npz(path, "pose lattice", "run the dataset's uncertainty stage") as z:
+        meta = fileio.npz_meta(z, path, LATTICE_FORMAT, READABLE_LATTICE_VERSIONS, "a pose lattice")
+        stop = None
+        if "stop_measured_below" in z.files:
+            stop = LatticeStopEvidence(float(z["stop_measured_below"]),
+                                       *(z[f"stop_{name}"] for name in LatticeStopEvidence.ARRAYS))
+        lat = PoseLattice(z["positions"], z["headings"], float(z["spacing_m"]), z["hypotheses"],
+                          z["n_hypotheses"], z["error_deg"], z["error_cm"], z["cu_deg"], z["cu_cm"],
+                          z["seen_wd_mean"] if "seen_wd_mean" in z.files else None, stop)
     return check_lattice(lat, path), meta
 
 

@@ -161,23 +161,13 @@ class Forest:
 
     def save(self, path: Path | str) -> None:
         """Write the versioned ``.npz`` artifact atomically."""
-        with fileio.atomic_path(path) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez_compressed(f, **self.to_arrays())
+        fileio.write_npz(path, self.to_arrays(), compressed=True)
 
     @classmethod
     def load(cls, path: Path | str) -> "Forest":
         """Read an artifact written by ``save``; FormatError on anything unexpected."""
-        path = Path(path)
-        if not path.is_file():
-            raise FormatError(path, "forest artifact not found (rebuild it: python -m policy.forest)")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                return cls.from_arrays(z, path)
-        except (OSError, ValueError) as e:
-            if isinstance(e, FormatError):
-                raise
-            raise FormatError(path, f"unreadable forest artifact: {e}") from e
+        with fileio.read_npz(path, "forest artifact", "rebuild it: python -m policy.forest") as z:
+            return cls.from_arrays(z, path)
 
     def validate(self, where: Path | str = "forest") -> None:
         """Check structural invariants (children in range, leaves numbered 0..L-1)."""

@@ -237,47 +237,32 @@ class Relocaliser:
             res_positions=res.positions[used][slot_mask], res_colours=res.colours[used][slot_mask],
             mode_start=self.modes.start, mode_mean=self.modes.mean, mode_inv_cov=self.modes.inv_cov,
             mode_log_norm=self.modes.log_norm, mode_colour=self.modes.colour, mode_count=self.modes.count)
-        with fileio.atomic_path(path) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
+        fileio.write_npz(path, arrays)
 
     @classmethod
     def load(cls, path: Path | str) -> "Relocaliser":
         """Read a model written by ``save``; FormatError on a wrong or damaged file."""
-        path = Path(path)
-        if not path.is_file():
-            raise FormatError(path, "adapted relocaliser model not found")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                if meta.get("format") != MODEL_FORMAT:
-                    raise FormatError(path, f"not an adapted relocaliser model (format {meta.get('format')!r})")
-                if meta.get("version") != MODEL_FORMAT_VERSION:
-                    raise FormatError(path, f"model format version {meta.get('version')}, this reader knows "
-                                            f"{MODEL_FORMAT_VERSION}")
-                forest = Forest.from_arrays({k[len("forest_"):]: z[k] for k in z.files if k.startswith("forest_")},
-                                            path)
-                reloc = cls(forest, RelocaliserConfig.from_dict(meta["config"]))
-                res = reloc.reservoirs
-                seen = z["res_seen"]
-                if seen.shape != res.seen.shape:
-                    raise FormatError(path, "reservoir count does not match the forest's leaves")
-                res.seen[:] = seen
-                fill = res.fill
-                used = z["res_leaves"]
-                slot_mask = np.arange(res.capacity)[None, :] < fill[used, None]
-                leaf_idx = np.broadcast_to(used[:, None], slot_mask.shape)[slot_mask]
-                slot_idx = np.broadcast_to(np.arange(res.capacity)[None, :], slot_mask.shape)[slot_mask]
-                res.positions[leaf_idx, slot_idx] = z["res_positions"]
-                res.colours[leaf_idx, slot_idx] = z["res_colours"]
-                reloc.modes = Modes(z["mode_start"].astype(np.int64), z["mode_mean"], z["mode_inv_cov"],
-                                    z["mode_log_norm"], z["mode_colour"], z["mode_count"])
-                if reloc.modes.n_leaves != forest.n_leaves:
-                    raise FormatError(path, "mode table does not match the forest's leaves")
-                reloc.frames_adapted = int(meta.get("frames_adapted", 0))
-                reloc.frames_skipped = int(meta.get("frames_skipped", 0))
-        except (OSError, KeyError, ValueError) as e:
-            if isinstance(e, FormatError):
-                raise
-            raise FormatError(path, f"unreadable adapted relocaliser model: {e}") from e
+        with fileio.read_npz(path, "adapted relocaliser model") as z:
+            meta = fileio.npz_meta(z, path, MODEL_FORMAT, (MODEL_FORMAT_VERSION,), "an adapted relocaliser model")
+            forest = Forest.from_arrays({k[len("forest_"):]: z[k] for k in z.files if k.startswith("forest_")},
+                                        path)
+            reloc = cls(forest, RelocaliserConfig.from_dict(meta["config"]))
+            res = reloc.reservoirs
+            seen = z["res_seen"]
+            if seen.shape != res.seen.shape:
+                raise FormatError(path, "reservoir count does not match the forest's leaves")
+            res.seen[:] = seen
+            fill = res.fill
+            used = z["res_leaves"]
+            slot_mask = np.arange(res.capacity)[None, :] < fill[used, None]
+            leaf_idx = np.broadcast_to(used[:, None], slot_mask.shape)[slot_mask]
+            slot_idx = np.broadcast_to(np.arange(res.capacity)[None, :], slot_mask.shape)[slot_mask]
+            res.positions[leaf_idx, slot_idx] = z["res_positions"]
+            res.colours[leaf_idx, slot_idx] = z["res_colours"]
+            reloc.modes = Modes(z["mode_start"].astype(np.int64), z["mode_mean"], z["mode_inv_cov"],
+                                z["mode_log_norm"], z["mode_colour"], z["mode_count"])
+            if reloc.modes.n_leaves != forest.n_leaves:
+                raise FormatError(path, "mode table does not match the forest's leaves")
+            reloc.frames_adapted = int(meta.get("frames_adapted", 0))
+            reloc.frames_skipped = int(meta.get("frames_skipped", 0))
         return reloc

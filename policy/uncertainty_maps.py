@@ -249,7 +249,7 @@ def _cd_task(task: dict) -> dict:
                **{f"stop_{name}": a for name, a in stop.items()}, seen_sum=seen_sum, seen_cnt=seen_cnt, times=times,
                items=np.asarray(task["nodes"], np.int64),
                icp_errors=np.array(icp_errors, np.int64))
-    _write_npz(Path(task["cache"]), out)
+    fileio.write_npz(Path(task["cache"]), out)
     return {"cache": task["cache"], "frames": n * k, "times": times.tolist()}
 
 
@@ -325,15 +325,9 @@ def _wd_task(task: dict) -> dict:
     with numba_threads(wk.threads):
         counts = render_chunk_counts(wk.renderer, wk.reloc.forest, wk.examples, wk.intr, candidates,
                                      np.asarray(task["poses"]), task["lambda_wd_m"], task["pixel_step"])
-    _write_npz(Path(task["cache"]), dict(seen=counts.seen, missed=counts.missed, items=np.asarray(task["items"]),
-                                         pixels=np.array([counts.pixels, counts.pixels_missed], np.int64)))
+    fileio.write_npz(Path(task["cache"]), dict(seen=counts.seen, missed=counts.missed, items=np.asarray(task["items"]),
+                                               pixels=np.array([counts.pixels, counts.pixels_missed], np.int64)))
     return {"cache": task["cache"], "frames": len(task["poses"]), "seconds": time.perf_counter() - t0}
-
-
-def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    with fileio.atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
 
 
 def _read_cache(path: Path, items: np.ndarray | None = None) -> dict[str, np.ndarray] | None:

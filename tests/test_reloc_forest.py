@@ -74,8 +74,12 @@ def test_artifact_round_trip_and_version_check(tiny_forest, tmp_path):
     np.savez(tmp_path / "future.npz", **arrays)
     with pytest.raises(FormatError, match="version"):
         Forest.load(tmp_path / "future.npz")
-    with pytest.raises(FormatError):
+    with pytest.raises(FormatError, match="not found"):
         Forest.load(tmp_path / "missing.npz")
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(FormatError, match="cut.npz.*unreadable forest artifact"):
+        Forest.load(cut)
 
 
 def test_shipped_forest_loads():

@@ -123,6 +123,11 @@ def test_save_load_round_trip(adapted, data, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a model")
     with pytest.raises(FormatError):
         Relocaliser.load(tmp_path / "junk.npz")
+    # A copy cut short (an interrupted transfer) is a zip without its directory: named, not a raw BadZipFile.
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(FormatError, match="cut.npz.*unreadable adapted relocaliser model"):
+        Relocaliser.load(cut)
 
 
 def test_config_rejects_unknown_fields():
