@@ -1,8 +1,11 @@
 """The learned PPO policy (``policy.train.load_policy``) as an evaluated method.
 
-The policy acts on the environment's observation alone (deterministic: the
-most likely action) and never stops by itself: the episode ends on the
-camera-uncertainty stop rule or the step limit, as in the paper.
+The policy acts on the environment's observation alone and never stops by
+itself: the episode ends on the camera-uncertainty stop rule or the step limit,
+as in the paper. Two ways to act: the most likely action (``learned:<name>``)
+or an action drawn from the policy's distribution (``learned-sampled:<name>``),
+the policy PPO actually trained. Draws come from the environment's seeded
+generator, as the random baseline's do, so a rerun repeats every episode.
 """
 
 from __future__ import annotations
@@ -24,10 +27,15 @@ def load_cached(path: str):
 
 
 class LearnedPolicy(Policy):
-    def __init__(self, path: str, name: str):
+    def __init__(self, path: str, name: str, sampled: bool = False):
         super().__init__()
         self.path = path
         self.name = name
+        self.sampled = sampled
 
     def act(self, obs, info):
-        return load_cached(self.path).act(obs, deterministic=True)
+        policy = load_cached(self.path)
+        if not self.sampled:
+            return policy.act(obs, deterministic=True)
+        p = policy.action_probabilities(obs)
+        return int(self.rng.choice(len(p), p=p))

@@ -5,10 +5,11 @@ Names (``METHODS=`` of ``make eval``):
     no-movement, turn-around, camera-descent-t1, camera-descent-t2, scene-descent, random,
     markov, active-markov                       the heuristic baselines (eval.baselines, eval.markov)
     learned:<name>                              an exported PPO policy: policy/artifacts/policy-<name>.zip,
-                                                or learned:<path to a .zip>
+                                                or learned:<path to a .zip>; its most likely action
+    learned-sampled:<name>                      the same policy, actions drawn from its distribution
 
 ``all`` expands to every baseline plus every exported policy found in
-``policy/artifacts/``. A learned policy runs with the observation settings it
+``policy/artifacts/``, both ways. A learned policy runs with the observation settings it
 was trained with; everything else about the environment (motion, stop rule,
 step limit, mode) is the protocol's and the same for every method.
 """
@@ -26,6 +27,7 @@ from aclkit.recipe import REPO_ROOT
 
 ARTIFACTS = REPO_ROOT / "policy" / "artifacts"
 LEARNED_PREFIX = "learned:"
+SAMPLED_PREFIX = "learned-sampled:"
 
 BASELINES = ("no-movement", "turn-around", "camera-descent-t1", "camera-descent-t2", "scene-descent", "random",
              "markov", "active-markov")
@@ -58,6 +60,7 @@ class MethodSpec:
     label: str
     kind: str  # "baseline" | "learned"
     policy_path: str | None = None  # learned only
+    sampled: bool = False  # learned only: actions drawn from the policy's distribution
 
     @property
     def paper_key(self) -> str:
@@ -108,11 +111,13 @@ def expand(names: str | list[str]) -> list[str]:
     """A comma list (or list) of method names with ``all`` expanded; unknown names raise ValueError."""
     items = [n.strip() for n in (names.split(",") if isinstance(names, str) else names) if n.strip()]
     out: list[str] = []
+    learned = [prefix + p.stem.removeprefix("policy-") for p in exported_policies()
+               for prefix in (LEARNED_PREFIX, SAMPLED_PREFIX)]
     for n in items:
         if n == "all":
-            out += list(BASELINES) + [LEARNED_PREFIX + p.stem.removeprefix("policy-") for p in exported_policies()]
+            out += list(BASELINES) + learned
         elif n == "learned":
-            out += [LEARNED_PREFIX + p.stem.removeprefix("policy-") for p in exported_policies()]
+            out += learned
         else:
             spec(n)  # validates
             out.append(n)
@@ -123,17 +128,24 @@ def expand(names: str | list[str]) -> list[str]:
 def spec(name: str) -> MethodSpec:
     if name in BASELINES:
         return MethodSpec(name, LABELS[name], "baseline")
-    if name.startswith(LEARNED_PREFIX):
-        ref = name[len(LEARNED_PREFIX):]
+    if is_learned(name):
+        sampled = name.startswith(SAMPLED_PREFIX)
+        ref = name[len(SAMPLED_PREFIX if sampled else LEARNED_PREFIX):]
         path = Path(ref) if ref.endswith(".zip") else ARTIFACTS / f"policy-{ref}.zip"
         if not path.is_file():
             raise FormatError(path, f"method {name!r}: exported policy not found")
         stem = path.stem.removeprefix("policy-")
         parts = learned_parts(path)
         off = [k for k, on in parts.items() if not on]
-        what = "full" if not off else "w/o " + " & ".join(off)
-        return MethodSpec(name, f"Learned {stem} ({what})", "learned", str(path.resolve()))
-    raise ValueError(f"unknown method {name!r}; known: {', '.join(BASELINES)}, learned:<name>, all")
+        what = ("full" if not off else "w/o " + " & ".join(off)) + (", sampled" if sampled else "")
+        return MethodSpec(name, f"Learned {stem} ({what})", "learned", str(path.resolve()), sampled)
+    raise ValueError(f"unknown method {name!r}; known: {', '.join(BASELINES)}, learned:<name>, "
+                     f"learned-sampled:<name>, all")
+
+
+def is_learned(name: str) -> bool:
+    """Whether a method name is a learned policy (either way of acting)."""
+    return name.startswith((LEARNED_PREFIX, SAMPLED_PREFIX))
 
 
 def make_policy(name: str):
@@ -144,7 +156,7 @@ def make_policy(name: str):
     if s.kind == "learned":
         from eval.learned import LearnedPolicy
 
-        return LearnedPolicy(s.policy_path, name)
+        return LearnedPolicy(s.policy_path, name, sampled=s.sampled)
     if name == "no-movement":
         return b.NoMovement()
     if name == "turn-around":
@@ -168,6 +180,8 @@ def describe(name: str) -> dict[str, Any]:
     out: dict[str, Any] = {"name": name, "kind": s.kind}
     if s.kind == "learned":
         out["policy_sha256"] = fileio.sha256_file(s.policy_path)
+        if s.sampled:  # only then: the argmax policy's settings key stays what it was
+            out["sampled"] = True
         return out
     pol = make_policy(name)
     cfg = getattr(pol, "config", None)

@@ -441,7 +441,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
                                                     "sparse (dashed) basis stream.", sparse_png))
     scene_figs: dict[str, list[Figure]] = {}
     dense_methods = res.methods("dense")
-    frame_method = next((m for m in dense_methods if m.startswith(M.LEARNED_PREFIX)), None) or \
+    frame_method = next((m for m in dense_methods if M.is_learned(m)), None) or \
         next((m for m in ("camera-descent-t1", "scene-descent") if m in dense_methods), None)
     for scene in res.scenes:
         d = res.scene_dirs.get(scene)
@@ -569,7 +569,7 @@ def _summary(settings: dict[str, Any], res: Results) -> tuple[str, str]:
 
 def missing_methods(dense_methods: list[str]) -> list[str]:
     lines = []
-    if not any(m.startswith(M.LEARNED_PREFIX) for m in dense_methods):
+    if not any(M.is_learned(m) for m in dense_methods):
         found = M.exported_policies()
         lines.append("No learned policy in this report: " + (
             "none was requested." if found else "no exported PPO policy (policy/artifacts/policy-*.zip) exists yet; "
@@ -642,9 +642,9 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
         lo = min(d["accuracy"] for d in desc)
         out.append(f"Shape: descent baselines {'all above' if lo > nm['accuracy'] else 'NOT all above'} "
                    f"No-movement ({lo:.2f}% lowest vs {nm['accuracy']:.2f}%).")
-    learned = [r for m, r in dense.items() if m.startswith(M.LEARNED_PREFIX)]
+    learned = [r for m, r in dense.items() if M.is_learned(m)]
     if learned and dense:
-        best_base = max((r["accuracy"] for m, r in dense.items() if not m.startswith(M.LEARNED_PREFIX)), default=0)
+        best_base = max((r["accuracy"] for m, r in dense.items() if not M.is_learned(m)), default=0)
         best = max(r["accuracy"] for r in learned)
         out.append(f"Shape: the learned policy is {'best' if best > best_base else 'NOT best'} "
                    f"({best:.2f}% vs the best baseline's {best_base:.2f}%).")

@@ -385,6 +385,16 @@ class TrainedPolicy:
         action, _ = self.policy.predict(obs, deterministic=deterministic)
         return int(np.asarray(action).reshape(-1)[0])
 
+    def action_probabilities(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The policy's distribution over the actions (A,) for one observation (float64, sums to 1)."""
+        import torch
+
+        obs_t, _ = self.policy.obs_to_tensor(obs)
+        with torch.no_grad():
+            probs = self.policy.get_distribution(obs_t).distribution.probs
+        p = probs.cpu().numpy().reshape(-1).astype(np.float64)
+        return p / p.sum()
+
     def act_batch(self, obs: dict[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
         """Actions (B,) for a batch of observations (each array with a leading batch axis)."""
         action, _ = self.policy.predict(obs, deterministic=deterministic)

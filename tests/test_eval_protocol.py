@@ -294,3 +294,39 @@ def test_an_exported_policy_runs_as_a_method(scene, tmp_path):
     eps = _episodes(units, name)
     assert len(eps) == 2 and all(s.action in (0, 1, 2) for e in eps for s in e.steps[1:])
     assert all(e.end_reason in ("stop-rule", "step-limit") for e in eps)  # a learned policy never stops itself
+
+
+def test_a_sampled_policy_draws_from_its_distribution_and_repeats_under_a_seed(scene, tmp_path):
+    """``learned-sampled:`` acts by drawing from the policy's action distribution with the episode's seeded
+    generator: a rerun repeats every action, and an untrained (near-uniform) network draws more than one action."""
+    from eval import methods as M
+    from policy.train import _build_policy, export_policy, load_config, load_policy
+
+    cfg = load_config("cpu-small")
+    path = export_policy(_build_policy(cfg), cfg, tmp_path / "policy-untrained.zip")
+    name = f"learned-sampled:{path}"
+    s = M.spec(name)
+    assert M.is_learned(name) and s.sampled and "sampled" in s.label and s.paper_key == "learned"
+    assert M.describe(name)["sampled"] is True and "sampled" not in M.describe(f"learned:{path}")
+    runs = []
+    for out in ("a", "b"):
+        units, _ = _run([name], scene, tmp_path / out, max_steps=8, max_starts=3)
+        runs.append([[st.action for st in e.steps[1:]] for e in _episodes(units, name)])
+    assert runs[0] == runs[1]
+    assert len({a for ep in runs[0] for a in ep}) > 1
+
+    policy = load_policy(path)
+    obs = _observation(scene, P.env_config(P.EvalConfig(), name))
+    p = policy.action_probabilities(obs)
+    assert p.shape == (3,) and abs(p.sum() - 1) < 1e-9 and (p > 0).all()
+    assert int(np.argmax(p)) == policy.act(obs, deterministic=True)
+
+
+def _observation(scene, env_config):
+    """The first observation of an episode in the scene."""
+    from policy.env import ActiveLocalizationEnv
+
+    env = ActiveLocalizationEnv(scenes=[scene[1]], config=env_config)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    return obs
