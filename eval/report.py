@@ -642,10 +642,13 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
         lo = min(d["accuracy"] for d in desc)
         out.append(f"Shape: descent baselines {'all above' if lo > nm['accuracy'] else 'NOT all above'} "
                    f"No-movement ({lo:.2f}% lowest vs {nm['accuracy']:.2f}%).")
-    learned = [r for m, r in dense.items() if M.is_learned(m)]
-    if learned and dense:
-        best_base = max((r["accuracy"] for m, r in dense.items() if not M.is_learned(m)), default=0)
-        best = max(r["accuracy"] for r in learned)
+    learned = [r["accuracy"] for m, r in dense.items() if M.is_learned(m)]
+    baselines = [r["accuracy"] for m, r in dense.items() if not M.is_learned(m)]
+    if learned and baselines:
+        best, best_base = max(learned), max(baselines)
         out.append(f"Shape: the learned policy is {'best' if best > best_base else 'NOT best'} "
-                   f"({best:.2f}% vs the best baseline's {best_base:.2f}%).")
+                   f"({best:.2f}% vs the best baseline's {best_base:.2f}%: {best - best_base:+.2f} points; "
+                   f"our goal is +20).")
+    elif learned:
+        out.append("Shape: no baseline in this report, so the learned policy's rank is not judged.")
     return out

@@ -74,3 +74,19 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
     assert pixels.shape[0] >= 1000 and pixels.shape[1] >= 1000
     # Text, tables and pictures: far from a blank page.
     assert np.std(pixels[..., :3]) > 0.05 and (pixels[..., :3] < 0.5).mean() > 0.005
+
+
+def test_the_learned_policy_is_ranked_only_against_baselines_in_the_report():
+    from eval.report import gap_lines
+
+    def row(method, acc):
+        return {"method": method, "stream": "dense", "accuracy": acc, "coarse_accuracy": acc, "episodes": 100,
+                "outcomes": {"stopped_wrong": 0, "success": int(acc)}}
+
+    alone = gap_lines({"overall": [row("learned:x.zip", 68.0)]})
+    assert any("no baseline in this report" in line for line in alone)
+    assert not any("is best" in line for line in alone)
+    ranked = gap_lines({"overall": [row("learned:x.zip", 68.0), row("random", 62.0)]})
+    assert any("is best (68.00% vs the best baseline's 62.00%: +6.00 points" in line for line in ranked)
+    behind = gap_lines({"overall": [row("learned-sampled:x.zip", 50.0), row("random", 62.0)]})
+    assert any("NOT best" in line and "-12.00 points" in line for line in behind)
