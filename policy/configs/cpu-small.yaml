@@ -1,5 +1,5 @@
 # The shipped checkpoint's run (policy/artifacts/policy-cpu-small.zip): PPO in the cached (pose-lattice)
-# mode that fits a busy 2-core machine in about 45 minutes.
+# mode; 150k steps at ~40 steps/s take about 65 minutes on a 2-core machine that is also building scenes.
 #
 # Smaller than the paper on purpose, and only here (paper.yaml is the paper's scale):
 # - 64 x 64 map (the smallest the six 2x2 poolings allow) and 256 world-driven points;
@@ -19,7 +19,7 @@ eval_scenes:
   - data/mini/scenes/mini-test-*
   - data/acl-synthetic/scenes/acl-synthetic-test-*
 skip_incomplete_scenes: true   # train on the scenes whose uncertainty stage has run
-total_timesteps: 50000
+total_timesteps: 150000
 n_envs: 4
 vec_env: dummy                 # 2 cores: the update dominates; worker processes would only add copies
 seed: 0
