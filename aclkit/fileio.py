@@ -140,8 +140,10 @@ def read_npz(path: Path | str, what: str, missing_hint: str = "") -> Iterator[An
 def npz_meta(z: Any, path: Path | str, fmt: str, versions: tuple[int, ...], what: str) -> dict[str, Any]:
     """The archive's JSON ``meta`` record, checked to be format ``fmt`` at one of ``versions``."""
     meta = json.loads(str(z["meta"]))
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        raise FormatError(path, f"not {what} (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
+    if not isinstance(meta, dict):
+        raise FormatError(path, f"not {what} (its meta record is not a JSON object)")
+    if meta.get("format") != fmt:
+        raise FormatError(path, f"not {what} (format {meta.get('format')!r})")
     if meta.get("version") not in versions:
         raise FormatError(path, f"{what} format version {meta.get('version')}, this reader knows {list(versions)}")
     return meta

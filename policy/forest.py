@@ -139,16 +139,13 @@ class Forest:
     def from_arrays(cls, arrays: Any, where: Path | str) -> "Forest":
         """Inverse of ``to_arrays`` (``arrays`` may be an open npz); FormatError naming ``where``."""
         try:
-            meta = json.loads(str(arrays["meta"]))
+            meta = fileio.npz_meta(arrays, where, FOREST_FORMAT, (FOREST_FORMAT_VERSION,), "a forest artifact")
             a = {k: np.asarray(arrays[k]) for k in ("offsets", "channels", "feature", "threshold", "left", "leaf",
                                                     "roots")}
+        except FormatError:
+            raise
         except (KeyError, ValueError) as e:
             raise FormatError(where, f"unreadable forest: {e}") from e
-        if meta.get("format") != FOREST_FORMAT:
-            raise FormatError(where, f"not a forest artifact (format {meta.get('format')!r})")
-        if meta.get("version") != FOREST_FORMAT_VERSION:
-            raise FormatError(where, f"forest format version {meta.get('version')}, this reader knows "
-                                     f"{FOREST_FORMAT_VERSION}")
         try:
             forest = cls(FeatureSet(a["offsets"], a["channels"]), a["feature"].astype(np.int16),
                          a["threshold"].astype(np.float32), a["left"].astype(np.int32), a["leaf"].astype(np.int32),
