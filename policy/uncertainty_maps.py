@@ -143,7 +143,7 @@ class SceneWorker:
         self._examples = None
         self._icp = None
         self._stop_checker = None
-        self._wd: tuple[Path, Any, np.ndarray] | None = None
+        self._wd: tuple[Any, np.ndarray] | None = None
 
     @property
     def examples(self):
@@ -172,13 +172,15 @@ class SceneWorker:
                                                  CameraUncertaintyEstimator(self.scene_dir, self.intr, REFINE_ICP))
         return self._stop_checker
 
-    def wd_points(self, path: Path):
+    def wd_points(self):
+        """A k-d tree over the scene's U_wd points and their U_wd, read once (the stage writes the
+        points before any lattice task asks for them)."""
         from scipy.spatial import cKDTree
 
-        if self._wd is None or self._wd[0] != path:
-            pts = uf.check_world_driven(np.load(path, allow_pickle=False), path)
-            self._wd = (path, cKDTree(pts[:, :3]), pts[:, 3].astype(np.float64))
-        return self._wd[1], self._wd[2]
+        if self._wd is None:
+            pts = uf.read_world_driven(self.scene_dir)
+            self._wd = (cKDTree(pts[:, :3]), pts[:, 3].astype(np.float64))
+        return self._wd
 
 
 _WORKER: SceneWorker | None = None
@@ -204,7 +206,7 @@ def _cd_task(task: dict) -> dict:
     seen_cnt = np.zeros((n, k), np.int64)
     times = np.zeros(4)  # render, localise, icp, seen
     icp_errors = 0
-    tree, wd_u = wk.wd_points(Path(task["wd_points"]))
+    tree, wd_u = wk.wd_points()
     radius = task["lambda_wd_m"]
     rays = None
     for i, (node, (x, y)) in enumerate(zip(task["nodes"], task["positions"])):
@@ -552,7 +554,7 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
             tasks.append({"nodes": nodes.tolist(), "positions": positions[nodes].tolist(),
                           "headings": headings.tolist(),
                           "seed": [seed, params.seed_stream, PART_CD], "cache": str(cache),
-                          "wd_points": str(uf.world_driven_path(layout.root)), "lambda_wd_m": params.lambda_wd_m})
+                          "lambda_wd_m": params.lambda_wd_m})
     done = pool.run(_cd_task, tasks, f"{layout.root.name}: U_cd lattice", unit_of=lambda r: r["frames"],
                     total=sum(len(t["nodes"]) * params.n_cd for t in tasks))
     n, k = len(positions), params.n_cd

@@ -376,3 +376,22 @@ def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch
     with pytest.raises(FormatError, match="version 3") as e:
         uf.read_lattice(tmp_path)
     assert e.value.path == uf.lattice_path(tmp_path)
+
+
+def test_worker_reads_world_driven_points_through_the_guarded_reader(tmp_path):
+    """A lattice worker's U_wd points come from the format's reader: a damaged file is a FormatError
+    that names it, not a raw numpy error inside a spawned worker."""
+    from policy.uncertainty_maps import SceneWorker
+
+    worker = SceneWorker.__new__(SceneWorker)  # only the U_wd part: no renderer or relocaliser needed
+    worker.scene_dir, worker._wd = tmp_path, None
+    wd = uf.world_driven_path(tmp_path)
+    wd.parent.mkdir(parents=True, exist_ok=True)
+    wd.write_bytes(b"garbage")
+    with pytest.raises(FormatError, match="unreadable") as e:
+        worker.wd_points()
+    assert e.value.path == wd
+    pts = np.array([[0, 0, 1, 0.25], [2, 0, 1, 0.75]], np.float32)
+    uf.write_world_driven(tmp_path, pts)
+    tree, u = worker.wd_points()
+    assert tree.query([1.9, 0.1, 1.0])[1] == 1 and u.tolist() == [0.25, 0.75]
