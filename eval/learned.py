@@ -37,5 +37,4 @@ class LearnedPolicy(Policy):
         policy = load_cached(self.path)
         if not self.sampled:
             return policy.act(obs, deterministic=True)
-        p = policy.action_probabilities(obs)
-        return int(self.rng.choice(len(p), p=p))
+        return policy.sample(obs, self.rng)

@@ -12,7 +12,8 @@ perception with the live one along the live trajectories.
 
 Agents:
 
-* ``policy``: ``load_policy(path).act(obs)`` (deterministic);
+* ``policy``: ``load_policy(path).act(obs)`` (deterministic); with ``--stochastic`` also
+  ``policy-sampled``: ``TrainedPolicy.sample`` with a generator seeded per episode;
 * ``random``: uniform actions from a seeded generator;
 * ``turn-around`` (the paper's baseline): 12 left turns of 30 deg in place; the
   episode's estimate is that of the frame with the smallest camera uncertainty
@@ -76,13 +77,12 @@ class PolicyAgent:
         self.policy, self.name, self.deterministic = policy, name, deterministic
 
     def begin(self, seed: int) -> None:
-        if not self.deterministic:  # sampled actions: seed torch per episode so episodes repeat
-            import torch
-
-            torch.manual_seed(seed)
+        self.rng = np.random.default_rng([seed, 11])  # sampled actions: seeded per episode, so episodes repeat
 
     def act(self, obs) -> int:
-        return self.policy.act(obs, deterministic=self.deterministic)
+        if self.deterministic:
+            return self.policy.act(obs, deterministic=True)
+        return self.policy.sample(obs, self.rng)
 
 
 @dataclass

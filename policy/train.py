@@ -395,6 +395,12 @@ class TrainedPolicy:
         p = probs.cpu().numpy().reshape(-1).astype(np.float64)
         return p / p.sum()
 
+    def sample(self, obs: dict[str, np.ndarray], rng: np.random.Generator) -> int:
+        """An action drawn from the policy's distribution with ``rng`` (not torch's global generator),
+        so a caller that seeds ``rng`` per episode repeats every episode."""
+        p = self.action_probabilities(obs)
+        return int(rng.choice(len(p), p=p))
+
     def act_batch(self, obs: dict[str, np.ndarray], deterministic: bool = True) -> np.ndarray:
         """Actions (B,) for a batch of observations (each array with a leading batch axis)."""
         action, _ = self.policy.predict(obs, deterministic=deterministic)

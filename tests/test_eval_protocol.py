@@ -320,6 +320,10 @@ def test_a_sampled_policy_draws_from_its_distribution_and_repeats_under_a_seed(s
     p = policy.action_probabilities(obs)
     assert p.shape == (3,) and abs(p.sum() - 1) < 1e-9 and (p > 0).all()
     assert int(np.argmax(p)) == policy.act(obs, deterministic=True)
+    draws = [policy.sample(obs, rng) for rng in (np.random.default_rng(5), np.random.default_rng(5)) for _ in range(600)]
+    assert draws[:600] == draws[600:]  # the caller's generator alone decides the draw
+    freq = np.bincount(draws[:600], minlength=3) / 600
+    assert np.abs(freq - p).max() < 0.08  # ~4 standard errors of a 600-draw frequency
 
 
 def _observation(scene, env_config):

@@ -177,3 +177,11 @@ def test_the_shipped_checkpoint_loads_and_acts(toy):
     assert policy.act(obs) in (0, 1, 2)
     batch = {k: np.stack([v, v]) for k, v in obs.items()}
     assert policy.act_batch(batch).shape == (2,)
+    from policy.compare import PolicyAgent
+
+    sampled = PolicyAgent(policy, "policy-sampled", deterministic=False)
+    draws = []
+    for _ in range(2):  # the same episode seed gives the same draws
+        sampled.begin(3)
+        draws.append([sampled.act(obs) for _ in range(30)])
+    assert draws[0] == draws[1] and set(draws[0]) <= {0, 1, 2}
