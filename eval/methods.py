@@ -68,10 +68,17 @@ class MethodSpec:
         settings match ("" for a variant the paper does not report, e.g. without M_cd but with R_e)."""
         if self.kind != "learned":
             return self.name
-        parts = learned_parts(self.policy_path)
-        return {(True, True, True): "learned", (False, True, True): "learned-no-re",
-                (False, False, True): "learned-no-re-no-mcd",
-                (False, True, False): "learned-no-re-no-mwd"}.get((parts["R_e"], parts["M_cd"], parts["M_wd"]), "")
+        return paper_variant(learned_parts(self.policy_path))
+
+
+# The paper's learned variants by the parts they keep (R_e, M_cd, M_wd): its ablations all drop R_e.
+PAPER_VARIANTS = {(True, True, True): "learned", (False, True, True): "learned-no-re",
+                  (False, False, True): "learned-no-re-no-mcd", (False, True, False): "learned-no-re-no-mwd"}
+
+
+def paper_variant(parts: dict[str, bool]) -> str:
+    """The PAPER_* key of a policy trained with these parts ("" when the paper has no such row)."""
+    return PAPER_VARIANTS.get((parts["R_e"], parts["M_cd"], parts["M_wd"]), "")
 
 
 def learned_parts(path: str | Path) -> dict[str, bool]:
@@ -96,6 +103,11 @@ def learned_parts(path: str | Path) -> dict[str, bool]:
                 break
     if not isinstance(cfg, dict):
         raise FormatError(path, "no training configuration (config.yaml) found for this policy")
+    return config_parts(cfg)
+
+
+def config_parts(cfg: dict) -> dict[str, bool]:
+    """``learned_parts`` of a training configuration (as ``policy.train.config_to_dict`` writes it)."""
     env = cfg.get("env") or {}
     obs = env.get("observation") or {}
     return {"R_e": float(env.get("exploration_reward", 0.1)) > 0, "M_cd": bool(obs.get("use_camera_map", True)),

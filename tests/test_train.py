@@ -96,14 +96,23 @@ def test_shipped_configs_load(name):
 
 def test_configs_cover_the_paper_scale_the_cpu_run_and_the_ablations():
     names = set(available_configs())
-    assert {"cpu-small", "paper", "paper-no-explore", "paper-no-cd", "paper-no-wd"} <= names
+    assert {"cpu-small", "paper", "paper-no-re", "paper-no-re-no-cd", "paper-no-re-no-wd"} <= names
     paper = load_config("paper")
     assert paper.env.observation.map_size == 256 and paper.env.observation.n_points == 16384
     assert paper.total_timesteps == 2_000_000 and paper.ppo.gamma == 0.99 and paper.ppo.clip_range == 0.1
     assert paper.ppo.n_epochs == 4 and paper.ppo.learning_rate == 3e-4
-    assert load_config("paper-no-explore").env.exploration_reward == 0.0
-    assert not load_config("paper-no-cd").env.observation.use_camera_map
-    assert not load_config("paper-no-wd").env.observation.use_world_map
+    assert load_config("paper-no-re").env.exploration_reward == 0.0
+    assert not load_config("paper-no-re-no-cd").env.observation.use_camera_map
+    assert not load_config("paper-no-re-no-wd").env.observation.use_world_map
+    # Each config is the paper's row of that name: the report files its results beside the paper's numbers.
+    from eval.methods import PAPER_FINE, config_parts, paper_variant
+
+    for name, row in [("paper", "learned"), ("cpu-small", "learned"), ("paper-no-re", "learned-no-re"),
+                      ("paper-no-re-no-cd", "learned-no-re-no-mcd"), ("paper-no-re-no-wd", "learned-no-re-no-mwd")]:
+        assert paper_variant(config_parts(config_to_dict(load_config(name)))) == row and row in PAPER_FINE
+    only_cd = config_to_dict(load_config("paper-no-re-no-cd"))
+    only_cd["env"]["exploration_reward"] = 0.1
+    assert paper_variant(config_parts(only_cd)) == ""  # without M_cd but with R_e: no paper row
     small = load_config("cpu-small")
     assert small.env.mode == "cached" and small.env.observation.map_size == 64
 
