@@ -2,8 +2,9 @@
 
 A small set: the heuristic baselines with per-step work (Random, Camera-descent t+1 and t+2, Scene-descent,
 Markov and Active Markov localisation) from 16 stored test starts of one test scene, step limit 100. The scene is
-data/mini's processed test scene when its uncertainty outputs exist (real lattice), otherwise the
-rule-made oracle scene (``eval.oracle_scene``). Both runs must give identical episodes (seeded per start,
+the first with uncertainty outputs (a real lattice) of acl-synthetic-test-00 (the full split's kind of scene:
+longer episodes, so the start-up cost weighs less) and data/mini's test scene, otherwise the rule-made oracle
+scene (``eval.oracle_scene``). Both runs must give identical episodes (seeded per start,
 independent of the worker count); the ratio serial / parallel wall time is the speed-up of 2 workers, which on
 a 2-core machine bounds what the full test split gains. Spawned workers pay their imports and scene loading
 once (measured separately); on the full split (thousands of episodes) that cost vanishes.
@@ -23,7 +24,8 @@ from eval.episodes import read_results, summarise
 
 METHODS = ["random", "camera-descent-t1", "camera-descent-t2", "scene-descent", "markov", "active-markov"]
 STARTS = 16
-MINI_SCENE = REPO_ROOT / "data" / "mini" / "scenes" / "mini-test-00"
+SCENES = [(REPO_ROOT / "data" / "acl-synthetic" / "scenes" / "acl-synthetic-test-00", "data/acl-synthetic test-00"),
+          (REPO_ROOT / "data" / "mini" / "scenes" / "mini-test-00", "data/mini test scene")]
 
 
 def _run(scene: tuple[str, Path], out: Path, workers: int) -> tuple[float, dict]:
@@ -43,13 +45,15 @@ def _strip(eps) -> list[str]:
 def run() -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        if lattice_path(MINI_SCENE).is_file():
-            scene, kind = (MINI_SCENE.name, MINI_SCENE), "data/mini test scene"
+        ready = [(d, kind) for d, kind in SCENES if lattice_path(d).is_file()]
+        if ready:
+            (d, kind), = ready[:1]
+            scene = (d.name, d)
         else:
             from eval.oracle_scene import build_oracle_scene
 
             d = build_oracle_scene(tmp / "oracle-test-00", test_starts=STARTS)
-            scene, kind = (d.name, d), "oracle scene (data/mini not processed)"
+            scene, kind = (d.name, d), "oracle scene (no processed acl-synthetic or mini test scene)"
         serial_s, serial = _run(scene, tmp / "serial", 1)
         parallel_s, parallel = _run(scene, tmp / "parallel", 2)
         # What two spawned workers cost before their first episode (imports, scene loading): one tiny chunk each.
