@@ -582,6 +582,22 @@ def missing_methods(dense_methods: list[str]) -> list[str]:
     return lines
 
 
+def false_stop_kinds(eps: list[Episode]) -> dict[str, int]:
+    """The false stops (the stop rule fired on an estimate not within 5 cm / 5 deg) by how wrong they are:
+    ``near`` within 20 cm and 20 deg (the registration settled slightly off), ``far`` at least 50 cm or 30 deg
+    off (another place or a symmetric view that registers as well: what the scenes' repeated rooms and
+    objects cause), ``between`` the rest."""
+    out = {"near": 0, "between": 0, "far": 0}
+    for e in eps:
+        if e.end_reason != "stop-rule" or e.success:
+            continue
+        a = e.answer
+        kind = ("near" if a.error_cm < 20 and a.error_deg < 20 else
+                "far" if a.error_cm >= 50 or a.error_deg >= 30 else "between")
+        out[kind] += 1
+    return out
+
+
 def diagnostics(res: Results) -> list[str]:
     """Facts behind the numbers: how good the start estimates are, how often greedy descent cycles, how far
     Scene-descent walks."""
@@ -604,6 +620,13 @@ def diagnostics(res: Results) -> list[str]:
             cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-20:]}) <= 3 for e in capped)
             out.append(f"{label(m)}: {len(capped)} of {len(eps)} episodes reach the step limit; {cyc} of them spend "
                        f"their last 20 steps on at most 3 positions (greedy descent cycling between poses).")
+    stopping = [e for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")
+                for e in eps]
+    kinds = false_stop_kinds(stopping)
+    if sum(kinds.values()):
+        out.append(f"False stops by error: {kinds['far']} of {sum(kinds.values())} are at least 50 cm or 30° off "
+                   f"(another place, or a symmetric view, registers as well as the truth would), {kinds['near']} "
+                   f"within 20 cm / 20° (the registration settled slightly off), {kinds['between']} between.")
     eps = res.episodes.get(("dense", "scene-descent"), [])
     if eps:
         paths = [e.extra.get("path_m", 0.0) for e in eps if "path_m" in e.extra]

@@ -90,3 +90,21 @@ def test_the_learned_policy_is_ranked_only_against_baselines_in_the_report():
     assert any("is best (68.00% vs the best baseline's 62.00%: +6.00 points" in line for line in ranked)
     behind = gap_lines({"overall": [row("learned-sampled:x.zip", 50.0), row("random", 62.0)]})
     assert any("NOT best" in line and "-12.00 points" in line for line in behind)
+
+
+def test_false_stops_are_split_by_how_wrong_the_estimate_is():
+    from eval.episodes import Episode, StepRecord
+    from eval.report import false_stop_kinds
+
+    def episode(end, cm, deg):
+        ok = cm < 5 and deg < 5
+        step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=deg, error_cm=cm,
+                          success=ok, coarse_success=ok, cu_deg=1.0, cu_cm=1.0, confident=end == "stop-rule")
+        return Episode("random", "s", 0, 0, [step], end)
+
+    eps = [episode("stop-rule", 2, 1),  # a true stop: not counted
+           episode("stop-rule", 12, 1), episode("stop-rule", 3, 8),  # near misses
+           episode("stop-rule", 30, 2),  # between
+           episode("stop-rule", 400, 1), episode("stop-rule", 1, 180),  # another room; a symmetric view
+           episode("step-limit", 400, 1)]  # not a stop
+    assert false_stop_kinds(eps) == {"near": 2, "between": 1, "far": 2}
