@@ -40,6 +40,10 @@ log = logging.getLogger("aclkit")
 SCENE_BUILDER = "pipeline.build_scene"
 
 
+class StageListError(ValueError):
+    """A --stages list that cannot be built as asked (unknown, out of order or missing what a stage reads)."""
+
+
 class StageMissing(RuntimeError):
     """A stage the dataset needs is not implemented in this version of the toolkit."""
 
@@ -168,6 +172,47 @@ SCENE_STAGES: dict[str, StageFn | str] = {
 }
 
 
+# What each stage reads of earlier stages. Asking for a stage without these would
+# build a scene that quietly differs from a default build: without "shade" the
+# fast renderer falls back to the unlit albedo mesh, so every lattice frame of
+# the uncertainty stage (and every number evaluated on it) changes.
+STAGE_NEEDS: dict[str, tuple[str, ...]] = {
+    "scan": ("scene",),
+    "render": ("scan",),
+    "shade": ("render",),  # calibrated against the Cycles frames
+    "model": ("render",),
+    "qa": ("render",),
+    "relocaliser": ("render",),
+    "uncertainty": ("shade", "model", "relocaliser"),
+}
+
+
+def check_stages(stages: Sequence[str]) -> list[str]:
+    """``stages`` in build order; StageListError if one is unknown, the first is not 'scene', or one lacks
+    a stage it reads (``STAGE_NEEDS``)."""
+    unknown = sorted(set(stages) - set(SCENE_STAGES))
+    if unknown or not stages or stages[0] != "scene":
+        raise StageListError(f"must start with 'scene' and name stages among {list(SCENE_STAGES)}, "
+                             f"got {list(stages)}")
+    asked = set(stages)
+    missing = {s: [n for n in STAGE_NEEDS.get(s, ()) if n not in asked] for s in stages}
+    said = "; ".join(f"{s!r} reads the outputs of {', '.join(map(repr, n))}" for s, n in missing.items() if n)
+    if said:
+        raise StageListError(f"{said} (asked for {','.join(stages)}); add them: stages a scene already has "
+                             f"are skipped, so listing them costs nothing")
+    return [s for s in SCENE_STAGES if s in asked]
+
+
+def stages_reading(stages: Sequence[str]) -> set[str]:
+    """Every stage that reads the outputs of one of ``stages``, directly or through another stage."""
+    readers: set[str] = set()
+    frontier = set(stages)
+    while frontier:
+        frontier = {s for s, needs in STAGE_NEEDS.items() if frontier & set(needs)} - readers
+        readers |= frontier
+    return readers
+
+
 # The version of what each stage writes. Bump one when its outputs change meaning
 # or format: a complete scene built with an older version reruns that stage (and
 # every later stage it has) on the next `make dataset`, in place. Scenes whose
@@ -204,6 +249,18 @@ def recorded_stages(scene_dir: Path) -> list[str]:
         return list(manifest["stages"])
     legacy = ["scene", "scan", "render"]
     return legacy + (["model"] if (SceneLayout(scene_dir).scene_model / "model.json").is_file() else [])
+
+
+def lacking_default_stages(scene_dir: Path) -> list[str]:
+    """Stages of a default build (``SCENE_STAGES``) that a complete scene's manifest does not record.
+
+    Non-empty for a scene built by an older toolkit or with an explicit ``--stages``; [] when the
+    folder has no manifest (assembled by hand: nothing recorded to compare).
+    """
+    if not (scene_dir / "manifest.json").is_file():
+        return []
+    have = set(recorded_stages(scene_dir))
+    return [s for s in SCENE_STAGES if s not in have]
 
 
 def current_stages(scene_dir: Path) -> list[str]:
@@ -285,6 +342,14 @@ def run_scene_task(task: SceneTask) -> SceneResult:
         done = current_stages(task.scene_dir)
         # Outdated stages the scene has run again even when not asked for: its outputs must agree.
         stages += tuple(s for s in recorded_stages(task.scene_dir) if s not in done and s not in stages)
+        # A stage the scene lacks (say "shade", added to an older scene) makes the stages it has that read
+        # its outputs stale: they run again, or the scene would mix outputs with and without it.
+        stale = [s for s in done if s in stages_reading([s for s in stages if s not in done])]
+        if stale:
+            log.info("%s: %s read the output of stages it is now given; they run again",
+                     task.spec.scene_id, ", ".join(stale))
+            done = [s for s in done if s not in stale]
+            stages += tuple(s for s in stale if s not in stages)
         if set(stages) <= set(done):
             return SceneResult(task.spec.scene_id, task.spec.split, "skipped")
     return build_scene(task.spec, task.recipe_file, task.scene_dir, stages, done)
@@ -302,9 +367,7 @@ def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str
     if split not in (None, "train", "test"):
         raise ValueError(f"split must be 'train' or 'test', got {split!r}")
     out = Path(out)
-    unknown = sorted(set(stages) - set(SCENE_STAGES))
-    if unknown or not stages or stages[0] != "scene":
-        raise ValueError(f"stages must start with 'scene' and be among {list(SCENE_STAGES)}, got {list(stages)}")
+    stages = check_stages(stages)
     recipe = recipes.load_recipe(recipe_name)
     specs = write_dataset_skeleton(recipe, out)
     log.info("recipe %s: %d scenes (%d train, %d test) -> %s", recipe.name, len(specs),

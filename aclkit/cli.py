@@ -16,7 +16,7 @@ log = logging.getLogger("aclkit")
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    from aclkit.build import StageMissing, build_dataset, summary_table
+    from aclkit.build import StageListError, StageMissing, build_dataset, summary_table
     from aclkit.executor import ExecutorConfig
 
     out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
@@ -26,6 +26,9 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     except StageMissing as e:
         log.error("%s", e)
         return 3
+    except StageListError as e:
+        log.error("%s", e)
+        return 2
     print(summary_table(results))
     return 0 if all(r.status != "failed" for r in results) else 1
 

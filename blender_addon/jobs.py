@@ -58,14 +58,15 @@ def marker(work: Path, stage: str) -> Path:
 
 def parse_stages(text: str) -> list[str]:
     """The panel's Stages field, as ``aclkit dataset --stages`` takes it: empty means all (make dataset's default)."""
-    stages = scene_stages()
+    from aclkit.build import StageListError, check_stages
+
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
-        return stages
-    unknown = [n for n in names if n not in stages]
-    if unknown or names[0] != stages[0]:
-        raise ValueError(f"Stages: must start with {stages[0]!r} and name stages among {stages}, got {text!r}")
-    return [s for s in stages if s in names]
+        return scene_stages()
+    try:
+        return check_stages(names)
+    except StageListError as e:
+        raise ValueError(f"Stages: {e}") from e
 
 
 def stages_through(last: str) -> list[str]:

@@ -63,6 +63,7 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     if skipped and not max_scenes:
         notes.append(f"{len(skipped)} of the {len(split)} test scenes of {data} have no uncertainty outputs yet and "
                      f"are not in this report: {', '.join(skipped)}.")
+    notes += built_unlike_default(scenes)
     if sparse_names:
         root = Path(variants) if variants else Path("reports") / ".variants" / data.resolve().name
         t1 = time.perf_counter()
@@ -85,6 +86,23 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     paths = write_report(out, frames=frames, notes=notes)
     facts["report"] = {k: str(v) for k, v in paths.items()}
     return facts
+
+
+def built_unlike_default(scenes: list[tuple[str, Path]]) -> list[str]:
+    """Report notes for scenes whose manifest lacks a stage a default ``make dataset`` runs.
+
+    Such a scene was built by an older toolkit or with an explicit ``--stages``: without "shade", say,
+    its lattice frames show the unlit albedo, and its numbers are not comparable with a default build's.
+    """
+    from aclkit.build import lacking_default_stages
+
+    notes = []
+    for sid, d in scenes:
+        lacking = lacking_default_stages(d)
+        if lacking:
+            notes.append(f"{sid} was built without the {', '.join(lacking)} stage(s) of a default `make dataset`: "
+                         f"its numbers are not comparable with those of a default build (rerun `make dataset`).")
+    return notes
 
 
 def _jsonable(obj: Any) -> Any:

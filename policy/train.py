@@ -183,6 +183,12 @@ def resolve_scenes(patterns: list[str], need_lattice: bool, skip_incomplete: boo
         log.warning("skipping %d scene(s) without uncertainty outputs: %s", len(missing), [m.name for m in missing])
     if not usable:
         raise FormatError(patterns[0], "no usable scene")
+    from aclkit.build import lacking_default_stages
+
+    for s in usable:
+        if lacking := lacking_default_stages(s):
+            log.warning("%s was built without the %s stage(s) of a default `make dataset`: it differs from a "
+                        "default build (rerun `make dataset`)", s.name, ", ".join(lacking))
     return usable
 
 

@@ -219,3 +219,48 @@ def test_building_one_split(tmp_path, fake_builder):
     assert build.verify_dataset(out) == []
     with pytest.raises(ValueError, match="split"):
         build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="val")
+
+
+def test_a_stage_list_without_what_a_stage_reads_is_refused_before_anything_is_written(tmp_path, caplog):
+    # Without "shade" the uncertainty stage's frames would be the unlit albedo: a scene unlike a default build.
+    stages = ("scene", "scan", "render", "model", "relocaliser", "uncertainty")
+    with pytest.raises(build.StageListError, match="'uncertainty' reads the outputs of 'shade'"):
+        build.build_dataset("mini", tmp_path / "data", stages=stages)
+    assert cli.main(["dataset", "--recipe", "mini", "--out", str(tmp_path / "data"),
+                     "--stages", ",".join(stages)]) == 2
+    assert "reads the outputs of 'shade'" in caplog.text
+    assert not (tmp_path / "data").exists()
+    assert build.check_stages(("scene", "render", "scan")) == ["scene", "scan", "render"]
+    assert build.stages_reading(["render"]) == {"shade", "model", "qa", "relocaliser", "uncertainty"}
+    assert build.stages_reading(["uncertainty"]) == set()
+
+
+def test_a_stage_added_to_a_scene_reruns_the_stages_it_has_that_read_it(tmp_path, fake_builder, monkeypatch):
+    runs = []
+
+    def stage(name):
+        def fn(spec, recipe_file, work):
+            runs.append(name)
+            (work / f"{name}.txt").write_text(name)
+        return fn
+
+    later = ("scan", "render", "shade", "model", "relocaliser", "uncertainty")
+    for name in later:
+        monkeypatch.setitem(build.SCENE_STAGES, name, stage(name))
+    # A scene built by a toolkit whose uncertainty stage did not read the shade stage's lit mesh.
+    monkeypatch.setitem(build.STAGE_NEEDS, "uncertainty", ("model", "relocaliser"))
+    out, recipe = tmp_path / "data", recipe_file(tmp_path, train=1, test=0)
+    build.build_dataset(recipe, out, stages=("scene", "scan", "render", "model", "relocaliser", "uncertainty"))
+    scene = out / "scenes" / "tiny-train-00"
+    assert fileio.read_json(scene / "manifest.json")["stages"] == ["scene", "scan", "render", "model",
+                                                                   "relocaliser", "uncertainty"]
+    monkeypatch.setitem(build.STAGE_NEEDS, "uncertainty", ("shade", "model", "relocaliser"))
+    runs.clear()
+    again = build.build_dataset(recipe, out, stages=("scene",) + later)
+    assert [r.status for r in again] == ["upgraded"]
+    assert runs == ["shade", "uncertainty"]  # model and relocaliser do not read the lit mesh: kept
+    assert fileio.read_json(scene / "manifest.json")["stages"] == ["scene", *later]
+    assert is_complete(scene) and fake_builder.read_text().split() == ["tiny-train-00"]
+    runs.clear()
+    assert [r.status for r in build.build_dataset(recipe, out, stages=("scene",) + later)] == ["skipped"]
+    assert runs == []

@@ -334,3 +334,20 @@ def _observation(scene, env_config):
     obs, _ = env.reset(seed=0)
     env.close()
     return obs
+
+
+def test_the_report_says_which_scenes_lack_a_default_stage(tmp_path):
+    from aclkit import fileio
+    from aclkit.build import SCENE_STAGES
+    from eval.cli import built_unlike_default
+
+    scenes = []
+    for sid, stages in (("full", list(SCENE_STAGES)), ("unlit", [s for s in SCENE_STAGES if s != "shade"]),
+                        ("by-hand", None)):
+        d = tmp_path / sid
+        d.mkdir()
+        if stages is not None:
+            fileio.write_json(d / "manifest.json", {"stages": stages})
+        scenes.append((sid, d))
+    notes = built_unlike_default(scenes)
+    assert len(notes) == 1 and notes[0].startswith("unlit was built without the shade stage"), notes
