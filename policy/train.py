@@ -341,7 +341,8 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
         model.save(run_dir / "final.zip")
         export = run_dir / f"policy-{cfg.name}.zip"
         export_policy(model.policy, cfg, export, {"timesteps": int(model.num_timesteps),
-                                                  "scenes": [s.name for s in scenes]})
+                                                  "scenes": [s.name for s in scenes],
+                                                  "scene_stages": scene_stages(scenes)})
     finally:
         vec.close()
     return {"run_dir": str(run_dir), "export": str(export), "timesteps": int(model.num_timesteps),
@@ -350,6 +351,14 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
 
 
 # ------------------------------------------------------------- the shipped policy
+
+
+def scene_stages(scenes: list[Path]) -> dict[str, list[str] | None]:
+    """The stages each training scene was built with (its manifest's record; None: no manifest), so an
+    exported policy says what kind of data it learned from."""
+    from aclkit.build import recorded_stages
+
+    return {s.name: recorded_stages(s) if (s / "manifest.json").is_file() else None for s in scenes}
 
 
 def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str, Any] | None = None) -> Path:

@@ -15,7 +15,7 @@ from policy.env import ActiveLocalizationEnv, EnvConfig
 from policy.observations import ObservationConfig
 from policy.toy_scene import ToyScene, write_toy_scene
 from policy.train import (CONFIG_DIR, PPOConfig, TrainConfig, available_configs, config_from_dict, config_to_dict,
-                          latest_checkpoint, load_config, load_policy, resolve_scenes, train)
+                          latest_checkpoint, load_config, load_policy, resolve_scenes, scene_stages, train)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,6 +66,8 @@ def test_tiny_ppo_run_learns_the_toy_scene_and_resumes(toy, tmp_path):
     assert export.stat().st_size < 1_000_000
     policy = load_policy(export)
     assert policy.env_config == tiny_config(toy.root, 3072).env
+    assert policy.meta["scenes"] == [toy.root.name]
+    assert policy.meta["scene_stages"] == {toy.root.name: None}  # the toy scene has no build manifest
     env = ActiveLocalizationEnv([toy.root], config=policy.env_config)
     seeds = np.arange(100, 130)
     rng = np.random.default_rng(0)
@@ -143,6 +145,11 @@ def test_resolve_scenes(toy, tmp_path):
         resolve_scenes([str(tmp_path / "scenes" / "s-*")], need_lattice=True)
     with pytest.raises(FormatError, match="no usable scene"):
         resolve_scenes([str(tmp_path / "scenes" / "s-*")], need_lattice=True, skip_incomplete=True)
+
+    built = tmp_path / "built"
+    built.mkdir()
+    (built / "manifest.json").write_text('{"stages": ["scene", "scan", "render"]}')
+    assert scene_stages([built, empty]) == {"built": ["scene", "scan", "render"], "s-00": None}
 
 
 def test_load_policy_rejects_other_files(tmp_path):
