@@ -33,7 +33,7 @@ from typing import Callable, Sequence
 from aclkit import fileio, recipe as recipes
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import Recipe, SceneSpec
-from aclkit.scene_format import SceneLayout, invalidate, verify_manifest, write_manifest
+from aclkit.scene_format import SceneLayout, invalidate, partial_folder, verify_manifest, write_manifest
 
 log = logging.getLogger("aclkit")
 
@@ -289,7 +289,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
     those stages marked finished) instead of rebuilt. ``stages`` should include
     the stages the scene had that are not in ``done`` (outdated ones run again).
     """
-    work = scene_dir.with_name(f".{scene_dir.name}.partial")
+    work = partial_folder(scene_dir)
     if done and scene_dir.is_dir():
         if work.exists():
             shutil.rmtree(work)

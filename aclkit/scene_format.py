@@ -38,6 +38,22 @@ MAP_UNKNOWN = 205
 # ------------------------------------------------------------------------ layout
 
 
+PARTIAL_SUFFIX = ".partial"
+
+
+def partial_folder(scene_dir: Path) -> Path:
+    """The hidden folder a scene is built in before it gets its final name (``.<id>.partial``)."""
+    return scene_dir.with_name(f".{scene_dir.name}{PARTIAL_SUFFIX}")
+
+
+def scene_name(folder: Path) -> str:
+    """The scene id of a scene folder or of its partial folder."""
+    name = Path(folder).name
+    if name.startswith(".") and name.endswith(PARTIAL_SUFFIX):
+        return name[1:-len(PARTIAL_SUFFIX)]
+    return name
+
+
 @dataclass(frozen=True)
 class SceneLayout:
     """Where each artefact lives inside one scene folder."""
@@ -46,6 +62,11 @@ class SceneLayout:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))  # accept str paths too
+
+    @property
+    def name(self) -> str:
+        """The scene's id: the folder name, also while the scene is built in its partial folder."""
+        return scene_name(self.root)
 
     @property
     def metadata(self) -> Path:

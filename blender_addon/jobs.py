@@ -37,7 +37,7 @@ from typing import Callable
 
 from aclkit import fileio
 from aclkit.recipe import Recipe, SceneSpec
-from aclkit.scene_format import SceneLayout, verify_manifest, write_manifest
+from aclkit.scene_format import SceneLayout, partial_folder, verify_manifest, write_manifest
 
 EVENT_PREFIX = "@@aclkit "  # worker stdout lines carrying a JSON event
 WORK_DIR = ".aclkit-work"
@@ -106,7 +106,7 @@ class Workspace:
 
     @property
     def work(self) -> Path:
-        return self.work_root / "scenes" / f".{self.spec.scene_id}.partial"
+        return partial_folder(self.work_root / "scenes" / self.spec.scene_id)
 
     @property
     def exported(self) -> Path:

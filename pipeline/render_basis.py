@@ -160,7 +160,7 @@ def render_stream(scene_dir: Path | str, recipe_path: str,
         settings.media_type, settings.file_format = "IMAGE", "PNG"
         settings.color_mode, settings.color_depth = "RGB", "8"
         try:
-            for key in tqdm(todo, desc=f"render {layout.root.name}", unit="frame"):
+            for key in tqdm(todo, desc=f"render {layout.name}", unit="frame"):
                 pose = np.asarray(key["world_from_cam"], dtype=np.float64)
                 camera.matrix_world = Matrix(blender_camera_from_opencv(pose).tolist())  # rows
                 start = time.perf_counter()

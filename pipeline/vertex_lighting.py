@@ -837,9 +837,9 @@ def shade_scene(scene_dir: Path | str, seed: int, settings: ShadeParams = ShadeP
     result = shade_mesh(vertices, triangles, colors, lights, settings, rng, intr, frames)
     result.info["seed"] = int(seed)
     fileio.write_mesh_ply(layout.lit_mesh, result.vertices, result.triangles, result.colors,
-                          f"aclkit lit mesh of {layout.root.name}: display-referred sRGB radiance")
+                          f"aclkit lit mesh of {layout.name}: display-referred sRGB radiance")
     fileio.write_json(layout.lit_mesh.with_suffix(".json"), result.info)
-    log.info("%s: lit mesh, %d vertices, exposure %s, %s", layout.root.name, result.info["vertices"],
+    log.info("%s: lit mesh, %d vertices, exposure %s, %s", layout.name, result.info["vertices"],
              result.info["exposure"], result.seconds)
     return {**result.info, "seconds": {**result.seconds, "total_s": round(time.perf_counter() - start, 2)}}
 

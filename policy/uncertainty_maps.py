@@ -489,7 +489,7 @@ def compute_world_driven(layout: SceneLayout, params: UncertaintyParams, seed: i
             tasks.append({"poses": poses[frames].tolist(), "items": frames.tolist(), "cache": str(cache),
                           "candidates": str(cand_path),
                           "lambda_wd_m": params.lambda_wd_m, "pixel_step": params.wd_pixel_step})
-    done = pool.run(_wd_task, tasks, f"{layout.root.name}: U_wd", unit_of=lambda r: r["frames"],
+    done = pool.run(_wd_task, tasks, f"{layout.name}: U_wd", unit_of=lambda r: r["frames"],
                     total=sum(len(t["poses"]) for t in tasks))
     seen = np.zeros(len(candidates), np.int64)
     missed = np.zeros(len(candidates), np.int64)
@@ -555,7 +555,7 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
                           "headings": headings.tolist(),
                           "seed": [seed, params.seed_stream, PART_CD], "cache": str(cache),
                           "lambda_wd_m": params.lambda_wd_m})
-    done = pool.run(_cd_task, tasks, f"{layout.root.name}: U_cd lattice", unit_of=lambda r: r["frames"],
+    done = pool.run(_cd_task, tasks, f"{layout.name}: U_cd lattice", unit_of=lambda r: r["frames"],
                     total=sum(len(t["nodes"]) * params.n_cd for t in tasks))
     n, k = len(positions), params.n_cd
     full = {"hypotheses": np.full((n, k, uf.MAX_HYPOTHESES, 4, 4), np.nan, np.float32),
@@ -579,7 +579,7 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
         icp_errors += int(arrays["icp_errors"])
     if icp_errors:
         log.warning("%s: %d ICP runs raised instead of reporting a failure; counted as failed (100 / 100)",
-                    layout.root.name, icp_errors)
+                    layout.name, icp_errors)
     if not filled.all():
         raise RuntimeError(f"{folder}: {int((~filled).sum())} lattice nodes have no result")
     seen_mean = np.where(full["seen_cnt"] > 0, full["seen_sum"] / np.maximum(full["seen_cnt"], 1), np.nan)
@@ -691,7 +691,7 @@ def write_pictures(layout: SceneLayout, u_map: np.ndarray, tmap: TraversableMap,
     import matplotlib.pyplot as plt
 
     folder = layout.uncertainty
-    name = layout.root.name
+    name = layout.name
     lam = f"{params.lambda_cd_cm:g} cm / {params.lambda_cd_deg:g}\N{DEGREE SIGN}"
 
     fig, ax = plt.subplots(figsize=(7, 5))
@@ -781,7 +781,7 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
                              params.test_start_max_uncertainty,
                              np.random.default_rng([seed, params.seed_stream, PART_STARTS]))
     uf.write_test_starts(layout.root, sel.poses, [
-        f"test starts of {layout.root.name}: x y yaw per line (metres, metres, radians; PlanarPose)",
+        f"test starts of {layout.name}: x y yaw per line (metres, metres, radians; PlanarPose)",
         f"rule: traversable cell centres >= {params.test_start_min_distance_m:g} m from every traversable cell "
         f"with U_cd <= {params.test_start_max_uncertainty:g}; heading uniform",
         f"qualifying fraction of the traversable area: {sel.qualifying_fraction:.4f}",
@@ -798,7 +798,7 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
     success = lat.success(params.lambda_cd_cm, params.lambda_cd_deg)
     confident = (lat.cu_cm < 5.0) & (lat.cu_deg < 5.0)
     info = {
-        "scene": layout.root.name, "seed": seed, "params": dataclasses.asdict(params), "workers": max(1, n_workers),
+        "scene": layout.name, "seed": seed, "params": dataclasses.asdict(params), "workers": max(1, n_workers),
         "reused": {"world_driven": wd_reused, "lattice": cd_reused},
         "timings_s": timings,
         "lattice": {"nodes": lat.n_nodes, "headings": lat.n_headings, "spacing_m": lat.spacing_m,
@@ -822,7 +822,7 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
                         "min_distance_used_m": sel.min_distance_used_m},
     }
     fileio.write_json(layout.uncertainty / INFO_FILE, info)
-    log.info("%s: U_cd mean %.3f over cells, U_wd mean %.3f, agreement r = %s, %.0f s", layout.root.name,
+    log.info("%s: U_cd mean %.3f over cells, U_wd mean %.3f, agreement r = %s, %.0f s", layout.name,
              info["camera_driven"]["u_cd_cell_mean"], wd_info["u_wd_mean"], agree.get("pearson_r"), timings["total_s"])
     return info
 

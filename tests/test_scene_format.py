@@ -202,3 +202,14 @@ def test_layout_accepts_string_paths(tmp_path):
     layout = SceneLayout(str(tmp_path))
     assert layout.stream("seq-50cm-60deg") == tmp_path / "basis" / "seq-50cm-60deg"
     assert layout.mesh == tmp_path / "mesh" / "scene.ply"
+
+
+def test_a_scene_keeps_its_id_while_built_in_its_partial_folder(tmp_path):
+    from aclkit.scene_format import partial_folder, scene_name
+
+    work = partial_folder(tmp_path / "scenes" / "acl-synthetic-test-00")
+    assert work == tmp_path / "scenes" / ".acl-synthetic-test-00.partial"
+    # Pictures, info records and file headers written during the build name the scene, not the hidden folder.
+    assert SceneLayout(work).name == scene_name(work) == "acl-synthetic-test-00"
+    assert SceneLayout(tmp_path / "scenes" / "acl-synthetic-test-00").name == "acl-synthetic-test-00"
+    assert scene_name(tmp_path / ".hidden") == ".hidden"

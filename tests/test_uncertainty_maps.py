@@ -142,9 +142,11 @@ def test_rerun_reuses_finished_results_without_localising(built, scene, monkeypa
     assert {n: (scene / "uncertainty" / n).read_bytes() for n in before} == before
     # A stricter accuracy threshold only changes the map: the lattice keeps every error (on a copy, so the
     # module's scene keeps its maps).
-    copy = shutil.copytree(scene, tmp_path / "copy")
+    # The copy sits in a build's partial folder: what the stage writes still names the scene.
+    copy = shutil.copytree(scene, tmp_path / ".copy.partial")
     strict = um.build_uncertainty(copy, dataclasses.replace(SMALL, lambda_cd_cm=1.0), seed=SEED, workers=2)
     assert strict["reused"] == {"world_driven": True, "lattice": True}
+    assert strict["scene"] == "copy" and "test starts of copy:" in (copy / "test_starts.txt").read_text()
     assert strict["camera_driven"]["u_cd_cell_mean"] >= built["camera_driven"]["u_cd_cell_mean"]
 
 
