@@ -63,10 +63,16 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def ray_head(tmp_path_factory):
+def ray_temp(tmp_path_factory) -> Path:
+    """The Ray head's --temp-dir: its processes carry it on their command lines, which tells them apart."""
+    return tmp_path_factory.mktemp("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_head(ray_temp):
     """A Ray head on loopback, started the way a user starts a cluster's head node."""
     port = _free_port()
-    tmp = tmp_path_factory.mktemp("ray")
+    tmp = ray_temp
     # One authentication mode for head and client: a local ray.init() (e.g. the scale-out benchmark) leaves a
     # token in ~/.ray that a later `ray start` picks up while this process' client would not send it.
     auth = pytest.MonkeyPatch()
@@ -81,13 +87,39 @@ def ray_head(tmp_path_factory):
     auth.undo()
 
 
-def _kill_first_scene_worker(stop: threading.Event, killed: list[int]) -> None:
-    """Wait for a Blender scene build, then SIGKILL it and the worker process that runs its task."""
+def _parent(pid: int) -> int:
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat.rsplit(")", 1)[1].split()[1])  # the name in parentheses may hold spaces
+
+
+def _started_under(pid: int, marker: Path, generations: int = 4) -> bool:
+    """Whether ``pid`` or one of its nearest ancestors has ``marker`` (a test's own folder) on its command line.
+
+    The watchers below kill processes by name; this keeps them to the test's own, never a build or an
+    evaluation the user runs beside the suite (which a bare ``pgrep`` pattern would find and kill too).
+    """
+    for _ in range(generations):
+        try:
+            if str(marker) in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace"):
+                return True
+            pid = _parent(pid)
+        except (OSError, ValueError, IndexError):
+            return False
+        if pid <= 1:
+            return False
+    return False
+
+
+def _kill_first_scene_worker(stop: threading.Event, killed: list[int], marker: Path) -> None:
+    """Wait for a Blender scene build of this test (under ``marker``), then SIGKILL it and the worker process
+    that runs its task."""
     while not stop.is_set() and not killed:
         out = subprocess.run(["pgrep", "-f", "pipeline.build_scene"], capture_output=True, text=True).stdout.split()
         for pid in map(int, out):
             try:
-                parent = int(Path(f"/proc/{pid}/stat").read_text().split()[3])
+                if not _started_under(pid, marker, generations=1):
+                    continue
+                parent = _parent(pid)
                 os.kill(pid, signal.SIGKILL)
                 os.kill(parent, signal.SIGKILL)
                 killed.append(parent)
@@ -99,7 +131,7 @@ def _kill_first_scene_worker(stop: threading.Event, killed: list[int]) -> None:
 
 def test_ray_build_survives_a_killed_worker_and_matches_the_serial_build(tmp_path, serial, ray_head):
     stop, killed = threading.Event(), []
-    watcher = threading.Thread(target=_kill_first_scene_worker, args=(stop, killed), daemon=True)
+    watcher = threading.Thread(target=_kill_first_scene_worker, args=(stop, killed, tmp_path), daemon=True)
     watcher.start()
     try:
         results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES,
@@ -122,12 +154,15 @@ def test_ray_build_survives_a_killed_worker_and_matches_the_serial_build(tmp_pat
     assert checksums(tmp_path / "data") == checksums(serial)
 
 
-def _kill_first_eval_chunk(stop: threading.Event, killed: list[int]) -> None:
-    """SIGKILL the first Ray worker seen running an evaluation chunk (Ray titles it ``ray::run_chunk``)."""
+def _kill_first_eval_chunk(stop: threading.Event, killed: list[int], marker: Path) -> None:
+    """SIGKILL the first worker of this test's Ray head (started with ``marker`` as its temp dir) seen running
+    an evaluation chunk (Ray titles it ``ray::run_chunk``)."""
     while not stop.is_set() and not killed:
         out = subprocess.run(["pgrep", "-f", "ray::run_chunk"], capture_output=True, text=True).stdout.split()
         for pid in map(int, out):
             try:
+                if not _started_under(pid, marker):
+                    continue
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
                 return
@@ -136,7 +171,7 @@ def _kill_first_eval_chunk(stop: threading.Event, killed: list[int]) -> None:
         time.sleep(0.02)
 
 
-def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_path, ray_head):
+def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_path, ray_head, ray_temp):
     from eval import protocol as P
     from eval.episodes import read_results
     from eval.oracle_scene import build_oracle_dataset
@@ -154,7 +189,7 @@ def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_
 
     serial, _ = evaluate(tmp_path / "serial", workers=1)
     stop, killed = threading.Event(), []
-    watcher = threading.Thread(target=_kill_first_eval_chunk, args=(stop, killed), daemon=True)
+    watcher = threading.Thread(target=_kill_first_eval_chunk, args=(stop, killed, ray_temp), daemon=True)
     watcher.start()
     try:
         on_ray, facts = evaluate(tmp_path / "ray", workers=2, ray_address=ray_head)
@@ -198,3 +233,17 @@ def test_a_full_disk_fails_the_scene_clearly_and_leaves_no_half_written_scene(tm
     results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
     assert [r.status for r in results] == ["complete", "complete"]
     assert all(is_complete(scenes / s) for s in ("tiny-train-00", "tiny-train-01"))
+
+
+def test_the_kill_watchers_spare_processes_that_are_not_the_tests(tmp_path):
+    """The watchers find their victims by name; a user's own build beside the suite must not be one."""
+    nap = [sys.executable, "-c", "import time; time.sleep(60)"]
+    ours, other = subprocess.Popen(nap + [str(tmp_path / "data")]), subprocess.Popen(nap + ["elsewhere"])
+    try:
+        assert _started_under(ours.pid, tmp_path, generations=1)
+        assert not _started_under(other.pid, tmp_path)
+    finally:
+        ours.kill()
+        other.kill()
+        ours.wait()
+        other.wait()
