@@ -226,6 +226,24 @@ def read_results(path: Path | str) -> tuple[dict[str, Any], list[Episode]]:
 # ----------------------------------------------------------------------- metrics
 
 
+def paired_difference(a: Iterable[Episode], b: Iterable[Episode], resamples: int = 10_000,
+                      seed: int = 0) -> dict[str, Any] | None:
+    """Fine-scale accuracy of ``a`` minus ``b`` (points) over the starts both ran, with a paired bootstrap 95 %
+    interval: the starts are resampled together, so the hardness they share cancels. None: no common start."""
+    sa = {(e.scene, e.start_index): float(e.success) for e in a}
+    sb = {(e.scene, e.start_index): float(e.success) for e in b}
+    keys = sorted(sa.keys() & sb.keys())
+    if not keys:
+        return None
+    d = np.array([sa[k] - sb[k] for k in keys])
+    rng = np.random.default_rng(seed)
+    means = np.concatenate([d[rng.integers(0, len(d), (n, len(d)))].mean(axis=1)  # batches bound the memory
+                            for n in np.diff(np.append(np.arange(0, resamples, 1000), resamples))])
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {"starts": len(keys), "difference": 100.0 * float(d.mean()), "ci95": [100.0 * lo, 100.0 * hi],
+            "resamples": resamples, "seed": seed}
+
+
 def summarise(episodes: Iterable[Episode], limit: int | None = None) -> dict[str, Any]:
     """Accuracy (%) at the fine and coarse thresholds and #steps averaged over the successful episodes.
 

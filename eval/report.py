@@ -36,7 +36,7 @@ import numpy as np
 from aclkit import fileio
 from aclkit.fileio import FormatError
 from eval import methods as M
-from eval.episodes import Episode, accuracy_curve, read_results, summarise
+from eval.episodes import Episode, accuracy_curve, paired_difference, read_results, summarise
 
 log = logging.getLogger("aclkit.eval")
 
@@ -114,7 +114,21 @@ def compute_metrics(res: Results, max_steps: int) -> dict[str, Any]:
                 per_scene.append({"stream": stream, "method": method, "scene": scene,
                                   **summarise([e for e in eps if e.scene == scene])})
             curves.append({"stream": stream, "method": method, **accuracy_curve(eps, max_steps)})
-    return {"overall": overall, "per_scene": per_scene, "curves": curves}
+    return {"overall": overall, "per_scene": per_scene, "curves": curves,
+            "learned_vs_best_baseline": learned_vs_best_baseline(res, overall)}
+
+
+def learned_vs_best_baseline(res: Results, overall: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The best learned policy against the best baseline on the dense stream, paired over their common starts."""
+    dense = [r for r in overall if r["stream"] == "dense" and r["accuracy"] is not None]
+    learned = [r for r in dense if M.is_learned(r["method"])]
+    baselines = [r for r in dense if not M.is_learned(r["method"])]
+    if not learned or not baselines:
+        return None
+    a = max(learned, key=lambda r: r["accuracy"])["method"]
+    b = max(baselines, key=lambda r: r["accuracy"])["method"]
+    paired = paired_difference(res.episodes[("dense", a)], res.episodes[("dense", b)])
+    return {"learned": a, "baseline": b, **paired} if paired else None
 
 
 def outcomes(eps: list[Episode]) -> dict[str, int]:
@@ -669,9 +683,12 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
     baselines = [r["accuracy"] for m, r in dense.items() if not M.is_learned(m)]
     if learned and baselines:
         best, best_base = max(learned), max(baselines)
+        paired = metrics.get("learned_vs_best_baseline")
+        interval = (f"; paired bootstrap over {paired['starts']} starts, 95% interval "
+                    f"[{paired['ci95'][0]:+.1f}, {paired['ci95'][1]:+.1f}]" if paired else "")
         out.append(f"Shape: the learned policy is {'best' if best > best_base else 'NOT best'} "
-                   f"({best:.2f}% vs the best baseline's {best_base:.2f}%: {best - best_base:+.2f} points; "
-                   f"our goal is +20).")
+                   f"({best:.2f}% vs the best baseline's {best_base:.2f}%: {best - best_base:+.2f} points"
+                   f"{interval}; our goal is +20).")
     elif learned:
         out.append("Shape: no baseline in this report, so the learned policy's rank is not judged.")
     return out

@@ -108,3 +108,35 @@ def test_false_stops_are_split_by_how_wrong_the_estimate_is():
            episode("stop-rule", 400, 1), episode("stop-rule", 1, 180),  # another room; a symmetric view
            episode("step-limit", 400, 1)]  # not a stop
     assert false_stop_kinds(eps) == {"near": 2, "between": 1, "far": 2}
+
+
+def test_paired_difference_resamples_the_common_starts_together():
+    from eval.episodes import Episode, StepRecord, paired_difference
+    from eval.report import gap_lines
+
+    def episode(method, scene, start, ok):
+        step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=0.0,
+                          error_cm=0.0 if ok else 50.0, success=ok, coarse_success=ok, cu_deg=1.0, cu_cm=1.0,
+                          confident=True)
+        return Episode(method, scene, start, 0, [step], "stop-rule")
+
+    rng = np.random.default_rng(3)
+    hard = rng.random(400) < 0.5  # starts both methods fail on
+    a = [episode("a", "s", i, bool(not hard[i])) for i in range(400)]
+    b = [episode("b", "s", i, bool(not hard[i] and i % 10 != 0)) for i in range(400)] + [episode("b", "t", 0, True)]
+    d = paired_difference(a, b)
+    assert d["starts"] == 400  # b's extra start has no partner in a
+    expected = 100.0 * sum(1 for i in range(400) if not hard[i] and i % 10 == 0) / 400
+    assert d["difference"] == pytest.approx(expected)
+    lo, hi = d["ci95"]
+    # Paired, the shared hardness cancels: the interval is narrow and excludes 0 for a ~5-point gain.
+    assert 0 < lo < expected < hi and hi - lo < 6
+    assert paired_difference(a, b) == d  # seeded
+    assert paired_difference(a, [episode("b", "u", 0, True)]) is None
+    line = next(x for x in gap_lines({"overall": [
+        {"method": "learned:x.zip", "stream": "dense", "accuracy": 55.0, "coarse_accuracy": 55.0, "episodes": 400,
+         "outcomes": {"stopped_wrong": 0, "success": 220}},
+        {"method": "random", "stream": "dense", "accuracy": 50.0, "coarse_accuracy": 50.0, "episodes": 400,
+         "outcomes": {"stopped_wrong": 0, "success": 200}}],
+        "learned_vs_best_baseline": {"learned": "learned:x.zip", "baseline": "random", **d}}) if "is best" in x)
+    assert f"paired bootstrap over 400 starts, 95% interval [{lo:+.1f}, {hi:+.1f}]" in line
