@@ -251,16 +251,19 @@ def recorded_stages(scene_dir: Path) -> list[str]:
     return legacy + (["model"] if (SceneLayout(scene_dir).scene_model / "model.json").is_file() else [])
 
 
+def built_stages(scene_dir: Path) -> list[str] | None:
+    """``recorded_stages`` of a scene with a manifest; None for a folder without one (assembled by hand)."""
+    return recorded_stages(scene_dir) if SceneLayout(scene_dir).manifest.is_file() else None
+
+
 def lacking_default_stages(scene_dir: Path) -> list[str]:
     """Stages of a default build (``SCENE_STAGES``) that a complete scene's manifest does not record.
 
     Non-empty for a scene built by an older toolkit or with an explicit ``--stages``; [] when the
-    folder has no manifest (assembled by hand: nothing recorded to compare).
+    folder has no manifest (nothing recorded to compare).
     """
-    if not (scene_dir / "manifest.json").is_file():
-        return []
-    have = set(recorded_stages(scene_dir))
-    return [s for s in SCENE_STAGES if s not in have]
+    have = built_stages(scene_dir)
+    return [] if have is None else [s for s in SCENE_STAGES if s not in have]
 
 
 def current_stages(scene_dir: Path) -> list[str]:
@@ -344,7 +347,8 @@ def run_scene_task(task: SceneTask) -> SceneResult:
         stages += tuple(s for s in recorded_stages(task.scene_dir) if s not in done and s not in stages)
         # A stage the scene lacks (say "shade", added to an older scene) makes the stages it has that read
         # its outputs stale: they run again, or the scene would mix outputs with and without it.
-        stale = [s for s in done if s in stages_reading([s for s in stages if s not in done])]
+        readers = stages_reading([s for s in stages if s not in done])
+        stale = [s for s in done if s in readers]
         if stale:
             log.info("%s: %s read the output of stages it is now given; they run again",
                      task.spec.scene_id, ", ".join(stale))

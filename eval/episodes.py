@@ -237,8 +237,8 @@ def paired_difference(a: Iterable[Episode], b: Iterable[Episode], resamples: int
         return None
     d = np.array([sa[k] - sb[k] for k in keys])
     rng = np.random.default_rng(seed)
-    means = np.concatenate([d[rng.integers(0, len(d), (n, len(d)))].mean(axis=1)  # batches bound the memory
-                            for n in np.diff(np.append(np.arange(0, resamples, 1000), resamples))])
+    batches = [min(1000, resamples - i) for i in range(0, resamples, 1000)]  # bound the index array's memory
+    means = np.concatenate([d[rng.integers(0, len(d), (n, len(d)))].mean(axis=1) for n in batches])
     lo, hi = np.percentile(means, [2.5, 97.5])
     return {"starts": len(keys), "difference": 100.0 * float(d.mean()), "ci95": [100.0 * lo, 100.0 * hi],
             "resamples": resamples, "seed": seed}

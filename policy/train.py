@@ -356,9 +356,9 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
 def scene_stages(scenes: list[Path]) -> dict[str, list[str] | None]:
     """The stages each training scene was built with (its manifest's record; None: no manifest), so an
     exported policy says what kind of data it learned from."""
-    from aclkit.build import recorded_stages
+    from aclkit.build import built_stages
 
-    return {s.name: recorded_stages(s) if (s / "manifest.json").is_file() else None for s in scenes}
+    return {s.name: built_stages(s) for s in scenes}
 
 
 def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str, Any] | None = None) -> Path:

@@ -72,7 +72,6 @@ def ray_temp(tmp_path_factory) -> Path:
 def ray_head(ray_temp):
     """A Ray head on loopback, started the way a user starts a cluster's head node."""
     port = _free_port()
-    tmp = ray_temp
     # One authentication mode for head and client: a local ray.init() (e.g. the scale-out benchmark) leaves a
     # token in ~/.ray that a later `ray start` picks up while this process' client would not send it.
     auth = pytest.MonkeyPatch()
@@ -80,7 +79,7 @@ def ray_head(ray_temp):
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     ray_cli = Path(sys.executable).with_name("ray")
     subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                    "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={tmp}", "--disable-usage-stats"],
+                    "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_temp}", "--disable-usage-stats"],
                    check=True, capture_output=True, env=env, timeout=120)
     yield f"127.0.0.1:{port}"
     subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, env=env, timeout=120)
