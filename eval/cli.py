@@ -82,10 +82,30 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     facts.update({"variants_s": variant_s, "total_s": time.perf_counter() - t0, "data": str(data),
                   "scenes": [s for s, _ in scenes], "methods": names, "sparse_methods": sparse_names,
                   "config": _jsonable(dataclasses.asdict(config))})
+    facts["history"] = run_history(out / "run.json", facts)
     fileio.write_json(out / "run.json", facts)
     paths = write_report(out, frames=frames, notes=notes)
     facts["report"] = {k: str(v) for k, v in paths.items()}
     return facts
+
+
+def run_history(run_file: Path, facts: dict[str, Any]) -> list[dict[str, Any]]:
+    """The earlier runs' summaries from ``run_file`` plus this one's, if it computed anything.
+
+    A report built up scene by scene (``make eval`` after each new scene) then still says what all of
+    its results cost in wall time, not only the last run's.
+    """
+    history = []
+    if run_file.is_file():
+        try:
+            history = list(fileio.read_json(run_file).get("history") or [])
+        except (FormatError, AttributeError):
+            log.warning("%s: unreadable, the run history starts again", run_file)
+    if facts["units_run"]:
+        history.append({"date": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_s": round(facts["wall_s"], 1),
+                        "workers": facts["workers"], "episodes_run": facts["episodes_run"],
+                        "units_run": facts["units_run"], "scenes": len(facts["scenes"])})
+    return history
 
 
 def built_unlike_default(scenes: list[tuple[str, Path]]) -> list[str]:

@@ -218,6 +218,37 @@ def timing_table(metrics: dict[str, Any], run: dict[str, Any] | None) -> dict[st
     return {"header": header, "rows": rows}
 
 
+def cost_lines(metrics: dict[str, Any], run: dict[str, Any] | None) -> list[str]:
+    """What the results cost in all, summed over their episodes (so incremental runs add up), and the runs."""
+    lines = []
+    for stream in sorted({r["stream"] for r in metrics["overall"]}):
+        rows = [r for r in metrics["overall"] if r["stream"] == stream and r.get("cpu_s_per_episode") is not None]
+        n_scenes = len({r["scene"] for r in metrics["per_scene"] if r["stream"] == stream})
+        for group, keep in (("the heuristic baselines", lambda m: not M.is_learned(m)),
+                            ("the learned policies", M.is_learned)):
+            part = [r for r in rows if keep(r["method"])]
+            if not part:
+                continue
+            cpu = sum(r["cpu_s_per_episode"] * r["episodes"] for r in part)
+            wall = sum(r["wall_s_per_episode"] * r["episodes"] for r in part)
+            lines.append(f"{stream}: {group} ({len(part)} method{'s' if len(part) > 1 else ''}, {sum(r['episodes'] for r in part)} episodes) "
+                         f"took {cpu / 3600:.2f} CPU-hours summed over their episodes ({wall / 3600:.2f} "
+                         f"worker-hours of wall time as run, {cpu / 60 / max(1, n_scenes):.1f} CPU-minutes "
+                         f"per scene over {n_scenes}).")
+    if run:
+        history = run.get("history") or []
+        if len(history) > 1:
+            hours = sum(h["wall_s"] for h in history) / 3600
+            episodes = sum(h["episodes_run"] for h in history)
+            workers = "/".join(sorted({str(h["workers"]) for h in history}))
+            lines.append(f"The results came from {len(history)} runs, together {hours:.2f} hours of wall time "
+                         f"({episodes} episodes; worker processes: {workers}).")
+        lines.append(f"Last run: {run.get('episodes_run', 0)} episodes in {run.get('wall_s', 0):.1f} s wall on "
+                     f"{run.get('workers')} worker process(es) ({run.get('units_skipped', 0)} results files "
+                     f"reused, {run.get('units_run', 0)} computed).")
+    return lines
+
+
 # ---------------------------------------------------------------------- figures
 
 
@@ -506,11 +537,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
     timing = timing_table(metrics, run)
     modes = outcome_table(metrics)
     settings = res.headers[0].get("protocol", {})
-    run_lines = []
-    if run:
-        run_lines.append(f"Last run: {run.get('episodes_run', 0)} episodes in {run.get('wall_s', 0):.1f} s wall on "
-                         f"{run.get('workers')} worker process(es) ({run.get('units_skipped', 0)} results files "
-                         f"reused, {run.get('units_run', 0)} computed).")
+    run_lines = cost_lines(metrics, run)
     summary_md, summary_html = _summary(settings, res)
 
     md = [f"# {title}", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}.", "", summary_md, ""]

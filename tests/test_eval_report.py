@@ -140,3 +140,32 @@ def test_paired_difference_resamples_the_common_starts_together():
          "outcomes": {"stopped_wrong": 0, "success": 200}}],
         "learned_vs_best_baseline": {"learned": "learned:x.zip", "baseline": "random", **d}}) if "is best" in x)
     assert f"paired bootstrap over 400 starts, 95% interval [{lo:+.1f}, {hi:+.1f}]" in line
+
+
+def test_cost_adds_up_over_the_episodes_and_the_runs_that_made_them(tmp_path):
+    from aclkit import fileio
+    from eval.cli import run_history
+    from eval.report import cost_lines
+
+    def row(method, cpu, wall, n=100):
+        return {"stream": "dense", "method": method, "episodes": n, "cpu_s_per_episode": cpu, "wall_s_per_episode": wall}
+
+    metrics = {"overall": [row("random", 0.6, 1.2), row("markov", 3.0, 6.0), row("learned:x.zip", 1.2, 2.4)],
+               "per_scene": [{"stream": "dense", "scene": s} for s in ("a", "b")]}
+    run_file = tmp_path / "run.json"
+    first = {"units_run": 2, "wall_s": 1800.0, "workers": 2, "episodes_run": 200, "scenes": ["a"]}
+    fileio.write_json(run_file, {**first, "history": run_history(run_file, first)})
+    reused = {"units_run": 0, "wall_s": 0.1, "workers": 1, "episodes_run": 0, "scenes": ["a"]}
+    assert len(run_history(run_file, reused)) == 1  # a run that only rewrote the report costs nothing
+    second = {"units_run": 3, "wall_s": 1800.0, "workers": 2, "episodes_run": 100, "scenes": ["a", "b"],
+              "units_skipped": 2}
+    history = run_history(run_file, second)
+    assert [h["episodes_run"] for h in history] == [200, 100]
+    lines = cost_lines(metrics, {**second, "history": history})
+    heuristic = next(x for x in lines if "heuristic" in x)
+    # (0.6 + 3.0) CPU-s x 100 episodes = 360 s = 0.10 CPU-hours, over 2 scenes = 3.0 CPU-minutes each.
+    assert "2 methods, 200 episodes) took 0.10 CPU-hours" in heuristic and "3.0 CPU-minutes per scene over 2" in heuristic
+    assert any("learned policies (1 method, 100 episodes) took 0.03 CPU-hours" in x for x in lines)
+    assert any("from 2 runs, together 1.00 hours of wall time (300 episodes" in x for x in lines)
+    run_file.write_text("{not json")
+    assert len(run_history(run_file, second)) == 1  # a damaged record starts again, it does not stop the report
