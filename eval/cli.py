@@ -148,6 +148,9 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
                    help="perception: the scene's pose lattice (cached, default) or render + localise + ICP (live)")
     s.add_argument("--max-steps", type=int, default=100, help="step limit (default 100, the paper's)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--stop-rule", default=None,
+                   help="the environment's stop rule, policy.env.STOP_RULES (default: EnvConfig's, 'ambiguity'; "
+                        "'ambiguity-motion' also asks the next frame to agree with the action; 'paper': U_cu alone)")
     s.add_argument("--sparse", default="", help=f"methods also run on the sparse-stream variants ('default': "
                                                 f"{DEFAULT_SPARSE}; default: none)")
     s.add_argument("--variants", default=None, help="where sparse variants are built (default: "
@@ -167,8 +170,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             paths = write_report(out, frames=not args.no_frames)
             print(f"report: {paths['html']}")
             return 0
+        overrides = (("stop_rule", args.stop_rule),) if args.stop_rule else ()
         config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
-                            ray_address=args.ray_address, max_starts=args.starts)
+                            ray_address=args.ray_address, max_starts=args.starts, env_overrides=overrides)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
         facts = evaluate(Path(args.data), args.methods, out, config, args.scenes, sparse,
                          Path(args.variants) if args.variants else None, frames=not args.no_frames)

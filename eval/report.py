@@ -605,6 +605,9 @@ def _summary(settings: dict[str, Any], res: Results) -> tuple[str, str]:
             f"Success: the final estimate within {th.get('fine_cm')} cm / {th.get('fine_deg')}° of the truth "
             f"(coarse: {th.get('coarse_cm')} cm / {th.get('coarse_deg')}°); #steps is averaged over the "
             f"successful episodes. Scenes: {', '.join(res.scenes)}.")
+    overrides = [f"{k}={v}" for k, v in settings.get("env_overrides") or []]
+    if overrides:
+        text += f" Environment settings changed from the defaults: {', '.join(overrides)}."
     return text, f"<p>{html.escape(text)}</p>"
 
 

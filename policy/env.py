@@ -13,7 +13,11 @@ Each step, at the true pose:
   (``CameraUncertaintyEstimator``: coloured ICP against the scene model), the
   stop rule's verdict (``stop_rule``: ``policy.camera_uncertainty.STOP_RULES``;
   the extra checks of a rule beyond the paper's run only when hypothesis 0
-  passes its own) and the observation (``policy.observations``).
+  passes its own) and the observation (``policy.observations``). The rule
+  ``"ambiguity-motion"`` stops only on the second of two consecutive frames
+  that both pass ``"ambiguity"`` and whose estimates the executed action
+  explains (``motion_confirms``): a twin place that registers as well as the
+  truth rarely keeps doing so after a turn.
 * ``mode="cached"``: the same, with the relocaliser and ICP replaced by the
   scene's pose lattice (``<scene>/uncertainty/lattice.npz``, written by the
   uncertainty stage): the true pose snaps to the nearest lattice node and
@@ -52,17 +56,21 @@ import numpy as np
 from gymnasium import spaces
 
 from aclkit import fileio
-from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, pose_error, world_from_cam_planar)
+from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, planar_from_world_from_cam, pose_error,
+                                world_from_cam_planar)
 from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
-from policy.motion import ACTION_NAMES, MotionConfig, execute
+from policy.motion import ACTION_NAMES, MotionConfig, execute, motion_bounds, relative_motion
 from policy.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
                                  observation_space)
 
 MODES = ("live", "cached")
 STARTS = ("uniform", "hard", "mixed", "test")
 ICP_CONFIGS = ("default", "paper")
-STOP_RULES = ("paper", "checked", "ambiguity")  # the keys of policy.camera_uncertainty.STOP_RULES
+STOP_RULES = ("paper", "checked", "ambiguity", "ambiguity-motion")
+# The per-frame rule (a key of policy.camera_uncertainty.STOP_RULES) of each rule; the others than the
+# identical ones also need the previous frame (EnvConfig.stop_rule).
+FRAME_RULES = {"paper": "paper", "checked": "checked", "ambiguity": "ambiguity", "ambiguity-motion": "ambiguity"}
 
 
 @dataclass(frozen=True)
@@ -78,7 +86,8 @@ class EnvConfig:
     # Which stop rule judges the estimate at those thresholds (policy.camera_uncertainty.STOP_RULES): "paper"
     # (U_cu alone, the paper's), "checked" (plus the reference-overlap check), "ambiguity" (the default, ours:
     # overlap check, refined U_cu and no other hypothesis explaining the frame as well; 94.7% precision at 5/5
-    # on the acl-synthetic test scenes against the paper rule's 84.8%, benchmarks/results/stop_rule_figure4.json).
+    # on the acl-synthetic test scenes against the paper rule's 84.8%, benchmarks/results/stop_rule_figure4.json),
+    # "ambiguity-motion" ("ambiguity" on two consecutive frames whose estimates the action explains).
     stop_rule: str = "ambiguity"
     success_cm: float = 5.0  # success of the final estimate against the truth
     success_deg: float = 5.0
@@ -269,10 +278,28 @@ def scene_uncertainty_estimator(root: str, intr: Intrinsics, icp: str):
 
 
 def stop_rule(config: EnvConfig):
-    """The ``StopRule`` the environment applies: ``config.stop_rule`` at ``stop_cm`` / ``stop_deg``."""
+    """The per-frame ``StopRule`` of ``config.stop_rule`` at ``stop_cm`` / ``stop_deg``."""
     from policy import camera_uncertainty as cu
 
-    return cu.STOP_RULES[config.stop_rule].with_thresholds(config.stop_cm, config.stop_deg)
+    return cu.STOP_RULES[FRAME_RULES[config.stop_rule]].with_thresholds(config.stop_cm, config.stop_deg)
+
+
+def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided: bool, config: EnvConfig) -> bool:
+    """Whether the executed ``action`` explains the step from the estimate ``before`` to the estimate ``after``.
+
+    Both are world_from_cam estimates that passed the per-frame stop rule, so each is trusted to
+    ``stop_cm`` / ``stop_deg``; the action's nominal motion must then agree with theirs to within its noise
+    bound (``policy.motion.motion_bounds``) plus twice those thresholds, in position and in yaw.
+    """
+    try:
+        a, b = planar_from_world_from_cam(before), planar_from_world_from_cam(after)
+    except ValueError:  # an estimate looking straight up or down explains nothing on the plane
+        return False
+    (f0, l0, y0), pos_m, yaw_rad = motion_bounds(action, collided, config.motion)
+    f, left, dyaw = relative_motion(a, b)
+    pos_tol = pos_m + 2.0 * config.stop_cm / 100.0
+    yaw_tol = yaw_rad + 2.0 * math.radians(config.stop_deg)
+    return math.hypot(f - f0, left - l0) <= pos_tol and abs(math.remainder(dyaw - y0, 2.0 * math.pi)) <= yaw_tol
 
 
 @functools.lru_cache(maxsize=None)
@@ -421,6 +448,7 @@ class ActiveLocalizationEnv(gym.Env):
         self._scene: SceneData | None = None
         self._pose: PlanarPose | None = None
         self._perception: Perception | None = None
+        self._stop = False  # the stop rule's verdict on the current frame
         self._steps = 0
         self._visits: dict[tuple[int, int], int] = {}
         self._perception_rng = np.random.default_rng(0)  # replaced at every reset
@@ -434,7 +462,17 @@ class ActiveLocalizationEnv(gym.Env):
         return perceive_cached(self._scene, self.config, pose)
 
     def _confident(self, p: Perception) -> bool:
+        """The per-frame rule's verdict on ``p``."""
         return p.estimate is not None and p.stop
+
+    def _stops(self, before: Perception | None, after: Perception, action: int | None, collided: bool) -> bool:
+        """The stop rule's verdict on ``after``, reached from ``before`` by ``action`` (None at the start)."""
+        if not self._confident(after):
+            return False
+        if FRAME_RULES[self.config.stop_rule] == self.config.stop_rule:
+            return True
+        return (before is not None and action is not None and self._confident(before)
+                and motion_confirms(before.estimate, after.estimate, action, collided, self.config))
 
     def _visit(self, pose: PlanarPose) -> int:
         cell = (math.floor(pose.x / self.config.visit_cell_m), math.floor(pose.y / self.config.visit_cell_m))
@@ -471,7 +509,7 @@ class ActiveLocalizationEnv(gym.Env):
             "success": bool(err_deg < c.success_deg and err_cm < c.success_cm),
             "cu_deg": p.cu_deg,
             "cu_cm": p.cu_cm,
-            "confident": self._confident(p),
+            "confident": self._stop,
             "collided": collided,
         }
         if p.lattice_index is not None:
@@ -527,6 +565,7 @@ class ActiveLocalizationEnv(gym.Env):
                 if not self._confident(perception):
                     break
         self._pose, self._perception = pose, perception
+        self._stop = self._stops(None, perception, None, False)
         self._steps = 0
         self._visits = {}
         self._visit(pose)
@@ -542,10 +581,11 @@ class ActiveLocalizationEnv(gym.Env):
         assert self._scene is not None
         self._pose, collided = execute(self._pose, action, self._scene.tmap, c.motion, self.np_random)
         self._steps += 1
-        self._perception = self._perceive(self._pose)
+        before, self._perception = self._perception, self._perceive(self._pose)
+        self._stop = self._stops(before, self._perception, action, collided)
         visits = self._visit(self._pose)
         reward = c.slack_reward + (c.exploration_reward / visits if c.exploration_reward else 0.0)
-        terminated = self._confident(self._perception)
+        terminated = self._stop
         truncated = not terminated and self._steps >= c.max_steps
         info = self._info(collided)
         if terminated:

@@ -98,3 +98,28 @@ def execute(pose: PlanarPose, action: int, tmap: TraversableMap, config: MotionC
     if path_is_free(tmap, pose, target, config.collision_step_m):
         return target, False
     return pose, True
+
+
+def relative_motion(before: PlanarPose, after: PlanarPose) -> tuple[float, float, float]:
+    """``after`` seen from ``before``: (metres forward, metres left, yaw change in radians, wrapped to (-pi, pi])."""
+    dx, dy = after.x - before.x, after.y - before.y
+    s, c = math.sin(before.yaw), math.cos(before.yaw)
+    dyaw = math.remainder(after.yaw - before.yaw, 2.0 * math.pi)
+    return -s * dx + c * dy, -c * dx - s * dy, dyaw
+
+
+def motion_bounds(action: int, collided: bool, config: MotionConfig) -> tuple[tuple[float, float, float], float, float]:
+    """What an executed action did at most: its nominal ``relative_motion`` and the radius its noise reaches.
+
+    Returns ((forward m, left m, yaw rad), position radius m, yaw radius rad). The noise is clipped at
+    ``clip_sigmas``; unclipped noise is bounded at 3 sigma (99.7 % per axis). A blocked step did not move.
+    """
+    bound = config.clip_sigmas if config.clip_sigmas > 0 else 3.0
+    if action == FORWARD:
+        if collided:
+            return (0.0, 0.0, 0.0), 0.0, 0.0
+        return (config.forward_m, 0.0, 0.0), math.sqrt(2.0) * bound * config.sigma_position_m, 0.0
+    if action in (TURN_LEFT, TURN_RIGHT):
+        sign = 1.0 if action == TURN_LEFT else -1.0
+        return (0.0, 0.0, math.radians(sign * config.turn_deg)), 0.0, math.radians(bound * config.sigma_yaw_deg)
+    raise ValueError(f"action must be 0 (forward), 1 (turn left) or 2 (turn right), got {action!r}")

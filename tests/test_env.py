@@ -404,9 +404,68 @@ def test_stop_rule_choice_in_cached_mode(toy, tmp_path):
 
 def test_stop_rule_names_match_the_rules():
     from policy import camera_uncertainty as cu
-    from policy.env import STOP_RULES
+    from policy.env import FRAME_RULES, STOP_RULES
 
-    assert set(STOP_RULES) == set(cu.STOP_RULES)
+    assert set(FRAME_RULES) == set(STOP_RULES) and set(FRAME_RULES.values()) == set(cu.STOP_RULES)
+    assert all(FRAME_RULES[name] == name for name in cu.STOP_RULES)  # a per-frame rule is its own frame rule
+
+
+def test_executed_motion_stays_within_its_bounds():
+    from policy.motion import motion_bounds, relative_motion
+
+    rng = np.random.default_rng(1)
+    for cfg in (MotionConfig(), MotionConfig(clip_sigmas=0.0)):
+        start = PlanarPose(1.0, 2.0, 0.7)
+        for action in (FORWARD, TURN_LEFT, TURN_RIGHT):
+            (f0, l0, y0), pos_m, yaw_rad = motion_bounds(action, False, cfg)
+            moves = np.array([relative_motion(start, intended_pose(start, action, cfg, rng)) for _ in range(3000)])
+            pos = np.hypot(moves[:, 0] - f0, moves[:, 1] - l0)
+            yaw = np.abs(np.remainder(moves[:, 2] - y0 + np.pi, 2 * np.pi) - np.pi)
+            inside = (pos <= pos_m + 1e-9) & (yaw <= yaw_rad + 1e-9)
+            # Clipped noise never leaves the bound; unclipped noise rarely does (3 sigma per axis).
+            assert inside.all() if cfg.clip_sigmas else inside.mean() > 0.99, (cfg, action, inside.mean())
+            assert pos.max() >= 0.5 * pos_m and yaw.max() >= 0.5 * yaw_rad  # and the bound is not loose
+    assert motion_bounds(FORWARD, True, MotionConfig()) == ((0.0, 0.0, 0.0), 0.0, 0.0)  # a blocked step
+    assert relative_motion(PlanarPose(0, 0, 0), PlanarPose(-0.1, 0.2, 0.5)) == pytest.approx((0.2, 0.1, 0.5))
+
+
+def test_ambiguity_motion_rule_stops_on_two_frames_the_action_explains(toy, tmp_path):
+    from policy.env import motion_confirms
+
+    env = make(toy, stop_rule="ambiguity-motion", **NO_NOISE)
+    _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})  # heading 0 localises exactly
+    assert not info["confident"]  # "ambiguity" alone stops here; this rule needs a second frame
+    _, _, term, _, info = env.step(FORWARD)
+    assert term and info["confident"] and info["success"] and info["step"] == 1
+    # Twins: every frame "localises" with a small camera uncertainty but 30 cm off along x, except
+    # heading 1, whose twin lies 30 cm the other way. The constant offset moves with the agent (the rule
+    # cannot tell that twin from the truth); the jump to heading 1's twin the turn does not explain.
+    lying = write_toy_scene(tmp_path / "lying", ToyScene(wrong_cu=(1.0, 1.0), confident_headings=()))
+    lat = uf.read_lattice(lying.root)
+    lat.hypotheses[:, 1, 0, 0, 3] -= 0.6
+    uf.write_lattice(lying.root, lat, {"generator": "test: heading 1's twin on the other side"})
+    env = ActiveLocalizationEnv([lying.root], stop_rule="ambiguity-motion", start_retries=0, **NO_NOISE)
+    _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})
+    assert not info["confident"]
+    for action in (TURN_LEFT, TURN_RIGHT):  # 0 -> 1 -> 0: each step jumps 60 cm between twins
+        _, _, term, _, info = env.step(action)
+        assert not term and not info["confident"]
+    _, _, term, _, info = env.step(FORWARD)  # heading 0's twin both times, 20 cm apart: explained
+    assert term and info["confident"] and not info["success"]
+    env = ActiveLocalizationEnv([lying.root], stop_rule="ambiguity", start_retries=0, **NO_NOISE)
+    _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})
+    assert info["confident"]  # the per-frame rule takes the first twin
+    # Tolerances: the action's noise bound plus each estimate's own 5 cm / 5 deg.
+    from aclkit.conventions import world_from_cam_planar
+
+    cfg, a = EnvConfig(stop_rule="ambiguity-motion"), PlanarPose(1.0, 1.0, 0.3)
+    pose = lambda p: world_from_cam_planar(p)  # noqa: E731
+    assert motion_confirms(pose(a), pose(a.forward(0.2 + 0.14 + 0.09)), FORWARD, False, cfg)
+    assert not motion_confirms(pose(a), pose(a.forward(0.2 + 0.14 + 0.11)), FORWARD, False, cfg)
+    assert motion_confirms(pose(a), pose(a.turn(math.radians(30 + 21.9))), TURN_LEFT, False, cfg)
+    assert not motion_confirms(pose(a), pose(a.turn(math.radians(30 + 22.1))), TURN_LEFT, False, cfg)
+    assert not motion_confirms(pose(a), pose(a.turn(math.radians(30))), TURN_RIGHT, False, cfg)
+    assert not motion_confirms(pose(a), pose(a.forward(0.2)), FORWARD, True, cfg)  # blocked: it did not move
 
 
 def test_ambiguity_rule_in_live_mode(live_scene):

@@ -274,6 +274,17 @@ def test_cli_writes_the_report_and_metrics(dataset, tmp_path):
     md = (out / "report.md").read_text()
     assert "Fine-scale accuracy" in md and "Coarse-scale accuracy" in md and "look-ahead" in md
     assert main(["--data", str(dataset), "--methods", "nope", "--out", str(out)]) == 2
+    assert main(["--data", str(dataset), "--methods", "random", "--out", str(out), "--stop-rule", "magic"]) == 2
+    # Another stop rule: new results files (the settings differ) and the report says which rule ran.
+    other = tmp_path / "motion-rule"
+    rc = main(["--data", str(dataset), "--methods", "random", "--out", str(other), "--starts", "3", "--workers", "1",
+               "--max-steps", "30", "--no-frames", "--stop-rule", "ambiguity-motion"])
+    assert rc == 0
+    head = json.loads((other / "results" / "dense" / "random" / f"{res.scenes[0]}.jsonl").open().readline())
+    assert head["protocol"]["env_overrides"] == [["stop_rule", "ambiguity-motion"]]
+    assert "changed from the defaults: stop_rule=ambiguity-motion" in (other / "report.md").read_text()
+    history = json.loads((other / "run.json").read_text())["history"]
+    assert len(history) == 1 and history[0]["episodes_run"] == 3
 
 
 def test_an_exported_policy_runs_as_a_method(scene, tmp_path):
