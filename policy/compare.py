@@ -123,8 +123,8 @@ def run_episode(env: ActiveLocalizationEnv, agent: Agent, scene: str, start, see
     trace = None
     if keep_trace:
         trace = [{"pose": i["pose"].tolist(), "has_estimate": i["estimate"] is not None, "confident": i["confident"],
-                  "success": i["success"], "estimate_xy": None if i["estimate"] is None else i["estimate"][:2, 3].tolist()}
-                 for i in infos]
+                  "frame_confident": i["frame_confident"], "success": i["success"],
+                  "estimate_xy": None if i["estimate"] is None else i["estimate"][:2, 3].tolist()} for i in infos]
     return Episode(info["scene"], tuple(float(v) for v in start), seed, int(info["step"]), bool(info["confident"]),
                    bool(res["success"]), float(res["error_cm"]), float(res["error_deg"]),
                    int(info["step"]) if info["confident"] else None, trace)
@@ -182,7 +182,7 @@ def step_agreement(scenes: list[str], live_episodes: list[Episode], env_config: 
                                      env_config.hard_start_ucd) for s in scenes}
 
     def verdicts(p, pose: PlanarPose) -> tuple[bool, bool, bool]:
-        conf = p.estimate is not None and p.stop  # the environment's stop rule, whichever it is
+        conf = p.estimate is not None and p.stop  # the stop rule's per-frame verdict, whichever rule it is
         succ = False
         if p.estimate is not None:
             d, c = pose_error(p.estimate, world_from_cam_planar(pose))
@@ -199,7 +199,7 @@ def step_agreement(scenes: list[str], live_episodes: list[Episode], env_config: 
     for ep in live_episodes:
         for step in ep.trace or []:
             pose = PlanarPose(*step["pose"])
-            live_v = (step["has_estimate"], step["confident"], step["success"])
+            live_v = (step["has_estimate"], step["frame_confident"], step["success"])
             p = perceive_cached(data[ep.scene], env_config, pose)
             cached_pairs.append((live_v, verdicts(p, pose)))
             if p.estimate is not None and step["estimate_xy"] is not None:

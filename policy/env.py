@@ -509,7 +509,8 @@ class ActiveLocalizationEnv(gym.Env):
             "success": bool(err_deg < c.success_deg and err_cm < c.success_cm),
             "cu_deg": p.cu_deg,
             "cu_cm": p.cu_cm,
-            "confident": self._stop,
+            "confident": self._stop,  # the stop rule's verdict (EnvConfig.stop_rule)
+            "frame_confident": self._confident(p),  # its per-frame rule's on this frame alone
             "collided": collided,
         }
         if p.lattice_index is not None:

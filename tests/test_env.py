@@ -434,7 +434,7 @@ def test_ambiguity_motion_rule_stops_on_two_frames_the_action_explains(toy, tmp_
 
     env = make(toy, stop_rule="ambiguity-motion", **NO_NOISE)
     _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})  # heading 0 localises exactly
-    assert not info["confident"]  # "ambiguity" alone stops here; this rule needs a second frame
+    assert not info["confident"] and info["frame_confident"]  # "ambiguity" alone stops here; this rule needs two
     _, _, term, _, info = env.step(FORWARD)
     assert term and info["confident"] and info["success"] and info["step"] == 1
     # Twins: every frame "localises" with a small camera uncertainty but 30 cm off along x, except
@@ -477,3 +477,15 @@ def test_ambiguity_rule_in_live_mode(live_scene):
     for (_, _, a), (_, _, b) in zip(paper, ours):  # same estimates and U_cu; ours confident only where the paper's is
         assert a["n_hypotheses"] == b["n_hypotheses"] and (a["cu_cm"], a["cu_deg"]) == (b["cu_cm"], b["cu_deg"])
         assert b["confident"] <= a["confident"]
+
+
+def test_cached_versus_live_agreement_compares_per_frame_verdicts(toy):
+    """policy.compare's per-step agreement replays single frames: under a two-frame rule it must compare the
+    per-frame verdicts, or every confident start frame would count as a disagreement."""
+    from policy.compare import RandomAgent, run_agents, step_agreement
+
+    cfg = EnvConfig(stop_rule="ambiguity-motion", max_steps=15)
+    eps = run_agents([str(toy.root)], [RandomAgent()], cfg, per_scene=6, keep_trace=True, progress=False)["random"]
+    assert any(s["frame_confident"] and not s["confident"] for e in eps for s in e.trace)  # the rules differ
+    agreement = step_agreement([str(toy.root)], eps, cfg)["cached_vs_live"]
+    assert agreement["steps"] > 6 and agreement["stop_rule_agreement"] == 1.0  # same cache: the same verdicts
