@@ -67,10 +67,11 @@ from policy.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps,
 MODES = ("live", "cached")
 STARTS = ("uniform", "hard", "mixed", "test")
 ICP_CONFIGS = ("default", "paper")
-STOP_RULES = ("paper", "checked", "ambiguity", "ambiguity-motion")
-# The per-frame rule (a key of policy.camera_uncertainty.STOP_RULES) of each rule; the others than the
-# identical ones also need the previous frame (EnvConfig.stop_rule).
+# Each stop rule (EnvConfig.stop_rule) -> the per-frame rule it applies (a key of
+# policy.camera_uncertainty.STOP_RULES). A rule named after its per-frame rule judges each frame alone;
+# "ambiguity-motion" also needs the previous frame (ActiveLocalizationEnv._stops).
 FRAME_RULES = {"paper": "paper", "checked": "checked", "ambiguity": "ambiguity", "ambiguity-motion": "ambiguity"}
+STOP_RULES = tuple(FRAME_RULES)
 
 
 @dataclass(frozen=True)
@@ -466,12 +467,13 @@ class ActiveLocalizationEnv(gym.Env):
         return p.estimate is not None and p.stop
 
     def _stops(self, before: Perception | None, after: Perception, action: int | None, collided: bool) -> bool:
-        """The stop rule's verdict on ``after``, reached from ``before`` by ``action`` (None at the start)."""
+        """The stop rule's verdict on ``after``, reached from ``before`` by ``action`` (both None at the start)."""
         if not self._confident(after):
             return False
-        if FRAME_RULES[self.config.stop_rule] == self.config.stop_rule:
+        rule = self.config.stop_rule
+        if FRAME_RULES[rule] == rule:  # a per-frame rule
             return True
-        return (before is not None and action is not None and self._confident(before)
+        return (before is not None and self._confident(before)
                 and motion_confirms(before.estimate, after.estimate, action, collided, self.config))
 
     def _visit(self, pose: PlanarPose) -> int:
