@@ -21,8 +21,13 @@ median agreement >= 0.96 and violation 0.000; a flipped camera axis or a
 1.3x scale error give agreement <= 0.1 (violation up to 0.47: in a closed box
 a flipped camera's points mostly land behind the walls, so agreement is the
 stronger test). All pairs whose
-camera centres lie within ``max_pair_distance_m`` are checked; pairs with
-fewer than ``min_projected`` projected points do not overlap and are skipped.
+camera centres lie within ``max_pair_distance_m`` are checked, in both
+directions: the measure is not symmetric. A camera close to a cupboard sees
+little of what its neighbours see (their points are occluded in it, so
+agreement of neighbour -> camera is low), while its own points are re-observed
+by them; a frame is therefore judged by its own points (the pairs it is
+``a`` of). Directed pairs with fewer than ``min_projected`` projected points
+do not overlap and are skipped.
 """
 
 from __future__ import annotations
@@ -75,12 +80,12 @@ def compare_pair(points_a_cam: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarr
 def check_stream(names: list[str], poses: dict[str, np.ndarray], depths: dict[str, np.ndarray], intr: Intrinsics,
                  stride: int = 4, tolerance_m: float = 0.03, tolerance_rel: float = 0.02,
                  max_pair_distance_m: float = 3.0, min_projected: int = 200) -> list[DepthPair]:
-    """Every overlapping pair (a before b in ``names``), in order; see the module docstring."""
+    """Every overlapping directed pair (a's points into b, for a != b), ordered by a then b; see the module docstring."""
     samples = {n: _sample(depths[n], intr, stride) for n in names}
     pairs = []
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            if np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]) > max_pair_distance_m:
+    for a in names:
+        for b in names:
+            if b == a or np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]) > max_pair_distance_m:
                 continue
             projected, agree, viol = compare_pair(samples[a], poses[a], depths[b], poses[b], intr,
                                                   tolerance_m, tolerance_rel)
@@ -89,6 +94,14 @@ def check_stream(names: list[str], poses: dict[str, np.ndarray], depths: dict[st
             pairs.append(DepthPair(a, b, projected, agree / max(len(samples[a]), 1), viol / projected, agree / projected))
     return pairs
 
+
+
+def own_agreement(names: list[str], pairs: list[DepthPair]) -> dict[str, float | None]:
+    """Each frame's best agreement over the frames its own points land in; None where they land in none."""
+    best: dict[str, float | None] = {n: None for n in names}
+    for pr in pairs:
+        best[pr.a] = max(best[pr.a] or 0.0, pr.agreement)
+    return best
 
 def consecutive_overlap(names: list[str], poses: dict[str, np.ndarray], depths: dict[str, np.ndarray],
                         intr: Intrinsics, stride: int = 4, tolerance_m: float = 0.03,

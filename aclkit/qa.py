@@ -79,7 +79,7 @@ log = logging.getLogger("aclkit.qa")
 
 REPORT = "report.json"
 SUMMARY = "summary.md"
-QA_VERSION = 3  # bump when a metric's definition changes: old reports are then recomputed
+QA_VERSION = 4  # bump when a metric's definition changes: old reports are then recomputed
 MIN_FRAMES = 3  # a similarity transform needs three centres; fewer frames cannot be checked
 MIN_DEPTH_SAMPLES = 100  # fewer triangulated observations with valid depth give no scale verdict
 
@@ -171,8 +171,8 @@ class DepthQA:
     violation_p90: Optional[float]
     agreement_median: Optional[float]
     overlap_median: Optional[float]
-    bad_frames: list[str]  # frames that agree with no overlapping frame
-    unchecked_frames: list[str]  # frames that overlap no other frame
+    bad_frames: list[str]  # frames whose own points agree with no overlapping frame
+    unchecked_frames: list[str]  # frames whose points land in no other frame (nothing to check them against)
     consecutive_overlap: list[float]  # per consecutive pair
     low_overlap_pairs: list[PairQA]  # consecutive pairs below min_consecutive_overlap (inliers field: 0)
 
@@ -800,11 +800,8 @@ def check_depth(stream_dir: Path, names: list[str], given: dict[str, np.ndarray]
               tolerance_rel=params.depth_tolerance_rel)
     checked = depth_consistency.check_stream(names, given, depths, intr, max_pair_distance_m=params.depth_max_pair_distance_m,
                                              min_projected=params.depth_min_projected, **kw)
-    per_frame: dict[str, list[float]] = {n: [] for n in names}
-    for pr in checked:
-        per_frame[pr.a].append(pr.agreement)
-        per_frame[pr.b].append(pr.agreement)
-    bad = [n for n in names if per_frame[n] and max(per_frame[n]) < params.min_frame_depth_agreement]
+    own = depth_consistency.own_agreement(names, checked)  # a frame is judged by its own points
+    bad = [n for n in names if own[n] is not None and own[n] < params.min_frame_depth_agreement]
     consecutive = depth_consistency.consecutive_overlap(names, given, depths, intr, **kw)
     viol = np.array([pr.violation for pr in checked])
     return DepthQA(
@@ -813,7 +810,7 @@ def check_depth(stream_dir: Path, names: list[str], given: dict[str, np.ndarray]
         violation_p90=float(np.percentile(viol, 90)) if len(viol) else None,
         agreement_median=float(np.median([pr.agreement for pr in checked])) if checked else None,
         overlap_median=float(np.median([pr.overlap for pr in checked])) if checked else None,
-        bad_frames=bad, unchecked_frames=[n for n in names if not per_frame[n]], consecutive_overlap=[round(c, 4) for c in consecutive],
+        bad_frames=bad, unchecked_frames=[n for n in names if own[n] is None], consecutive_overlap=[round(c, 4) for c in consecutive],
         low_overlap_pairs=[PairQA(a, b, 0) for (a, b), c in zip(zip(names, names[1:]), consecutive)
                            if c < params.min_consecutive_overlap])
 

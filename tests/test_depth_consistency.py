@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from aclkit import qa
-from aclkit.conventions import BLENDER_FROM_OPENCV, PlanarPose, world_from_cam_planar
-from aclkit.depth_consistency import check_stream, consecutive_overlap
+from aclkit.conventions import BLENDER_FROM_OPENCV, Intrinsics, PlanarPose, world_from_cam_planar
+from aclkit.depth_consistency import check_stream, consecutive_overlap, own_agreement
 from aclkit.fileio import write_pose
 from aclkit.recipe import QAParams
 from aclkit.scene_format import frame_paths, read_stream
@@ -45,6 +45,39 @@ def test_right_poses_agree_and_wrong_conventions_see_through_surfaces(frames):
         p[:3, 3] = 1.3 * p[:3, 3] - 1.0
     assert np.median([p.agreement for p in check_stream(names, scaled, depths, intr)]) < 0.3
 
+
+
+def _facing_z_depth(centre: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Depth of a camera looking along +z (identity rotation) at a wall z = 4 behind a plate z = 2.5, |x| <= 0.4, |y| <= 0.3."""
+    u, v = np.meshgrid(np.arange(intr.width) + 0.5, np.arange(intr.height) + 0.5)
+    rx, ry = (u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy
+    depth = np.full(u.shape, 4.0 - centre[2])
+    z = 2.5 - centre[2]
+    on_plate = (np.abs(centre[0] + z * rx) <= 0.4) & (np.abs(centre[1] + z * ry) <= 0.3)
+    depth[on_plate] = z
+    return depth.astype(np.float32)
+
+
+def test_a_camera_behind_an_occluder_is_judged_by_its_own_points():
+    # B stands close to the plate: the others' wall points are occluded in B (their agreement with B is
+    # low, as it must be), while everything B sees the others see too. B is right, and must pass.
+    intr = Intrinsics(width=64, height=48, fx=48.0, fy=48.0, cx=32.0, cy=24.0)
+    centres = {"a": np.array([0.0, 0.0, 0.0]), "a2": np.array([0.2, 0.0, 0.0]), "b": np.array([0.0, 0.0, 2.0])}
+    poses = {n: np.eye(4) for n in centres}
+    for n, c in centres.items():
+        poses[n][:3, 3] = c
+    depths = {n: _facing_z_depth(c, intr) for n, c in centres.items()}
+    names = list(centres)
+    pairs = {(p.a, p.b): p for p in check_stream(names, poses, depths, intr, stride=1)}
+    assert pairs["a", "b"].agreement < 0.3 and pairs["a", "b"].violation < 0.01  # occluded, not seen through
+    assert pairs["b", "a"].agreement > 0.95
+    own = own_agreement(names, list(pairs.values()))
+    assert min(own.values()) > 0.9, own
+    # B moved 0.6 m sideways: its plate points now float in front of the wall the others see.
+    moved = {n: p.copy() for n, p in poses.items()}
+    moved["b"][0, 3] += 0.6
+    own = own_agreement(names, check_stream(names, moved, depths, intr, stride=1))
+    assert own["b"] < 0.5 and own["a"] > 0.9 and own["a2"] > 0.9, own
 
 def test_consecutive_overlap_is_high_for_a_turn_and_zero_for_opposite_views(frames):
     intr, names, poses, depths = frames
