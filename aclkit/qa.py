@@ -26,8 +26,8 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
    stretches) are flagged and fail the stream.
 5. (d) Depth consistency (``aclkit.depth_consistency``, no texture needed):
    every overlapping pair's depths must agree under the given poses (no
-   seeing through surfaces); a frame that disagrees with its neighbours is
-   named. Consecutive keyframes that re-observe little of each other are
+   seeing through surfaces), checked both ways; a frame whose own points
+   agree with no other frame is named. Consecutive keyframes that re-observe little of each other are
    flagged.
 
 SfM needs matchable texture and overlap. When fewer than
@@ -590,7 +590,7 @@ def render_summary(report: QAReport) -> str:
         ("consecutive-pair inliers, median", f"{k.median_pair_inliers:.0f}", f"each >= {q.min_pair_inliers}"),
         ("SfM applicable (frames it can check)", f"{'yes' if report.sfm_applicable else 'no'} ({sfm_coverage(report):.2f})",
          f">= {q.sfm_min_frames_fraction}"),
-        ("depth: overlapping pairs checked", f"{report.depth.pairs_checked}", ""),
+        ("depth: overlapping pairs checked (each direction)", f"{report.depth.pairs_checked}", ""),
         ("depth: see-through fraction median / p90", f"{_num(report.depth.violation_median, '.3f')} / "
          f"{_num(report.depth.violation_p90, '.3f')}", f"median <= {q.max_depth_violation_median}"),
         ("depth: agreement median", _num(report.depth.agreement_median, ".3f"), f">= {q.min_depth_agreement_median}"),
