@@ -33,7 +33,8 @@ from typing import Callable, Sequence
 from aclkit import fileio, recipe as recipes
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import Recipe, SceneSpec
-from aclkit.scene_format import SceneLayout, invalidate, partial_folder, verify_manifest, write_manifest
+from aclkit.scene_format import (SceneLayout, clear_build_failure, invalidate, partial_folder, verify_manifest,
+                                 write_build_failure, write_manifest)
 
 log = logging.getLogger("aclkit")
 
@@ -305,6 +306,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
     if work.exists() and not _marker(work, stages[0]).exists():
         shutil.rmtree(work)  # the first stage never finished: start clean
     finished = [s for s in SCENE_STAGES if s in set(stages) | set(done)]
+    clear_build_failure(scene_dir)
     for stage in finished:
         if _marker(work, stage).exists():
             continue
@@ -317,6 +319,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         if problem:
             if stage == stages[0] and work.exists():
                 shutil.rmtree(work)
+            write_build_failure(scene_dir, stage, problem)  # a long unattended build must not hide it
             return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
         _marker(work, stage).touch()
     for stage in finished:

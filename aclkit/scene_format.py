@@ -46,6 +46,32 @@ def partial_folder(scene_dir: Path) -> Path:
     return scene_dir.with_name(f".{scene_dir.name}{PARTIAL_SUFFIX}")
 
 
+BUILD_FAILURE = "build_failure.json"  # in the partial folder: the stage that failed and why, until a rerun
+
+
+def write_build_failure(scene_dir: Path, stage: str, reason: str) -> None:
+    """Record in ``scene_dir``'s partial folder why its build stopped (read by reports; a rerun clears it)."""
+    work = partial_folder(scene_dir)
+    if work.is_dir():
+        fileio.write_json(work / BUILD_FAILURE, {"scene": scene_dir.name, "stage": stage, "reason": reason})
+
+
+def clear_build_failure(scene_dir: Path) -> None:
+    (partial_folder(scene_dir) / BUILD_FAILURE).unlink(missing_ok=True)
+
+
+def read_build_failure(scene_dir: Path) -> str | None:
+    """"<stage>: <reason>" of the last failed build of ``scene_dir``, or None (never failed, or rerun since)."""
+    path = partial_folder(scene_dir) / BUILD_FAILURE
+    if not path.is_file():
+        return None
+    try:
+        rec = fileio.read_json(path)
+        return f"{rec['stage']}: {rec['reason']}"
+    except (ValueError, KeyError, TypeError):
+        return f"unreadable failure record {path}"
+
+
 def scene_name(folder: Path) -> str:
     """The scene id of a scene folder or of its partial folder."""
     name = Path(folder).name

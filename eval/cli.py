@@ -24,6 +24,7 @@ from typing import Any
 
 from aclkit import fileio
 from aclkit.fileio import FormatError
+from aclkit.scene_format import read_build_failure
 
 log = logging.getLogger("aclkit.eval")
 
@@ -32,6 +33,19 @@ DEFAULT_SPARSE = "camera-descent-t1,camera-descent-t2,scene-descent,learned"  # 
 
 def default_out() -> Path:
     return Path("reports") / time.strftime("%Y-%m-%d")
+
+
+def missing_scene_notes(data: Path, present: set[str]) -> list[str]:
+    """Report notes on the test scenes of ``data`` not in ``present``, and why a failed build stopped."""
+    split = list((fileio.read_yaml(data / "splits.yaml") or {}).get("test") or [])
+    skipped = [s for s in split if s not in present]
+    if not skipped:
+        return []
+    notes = [f"{len(skipped)} of the {len(split)} test scenes of {data} have no uncertainty outputs yet and "
+             f"are not in this report: {', '.join(skipped)}."]
+    failed = {s: read_build_failure(data / "scenes" / s) for s in skipped}
+    return notes + [f"The build of {s} failed at {why} (its partial folder waits for a rerun)."
+                    for s, why in failed.items() if why]
 
 
 def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int | None = None,
@@ -58,11 +72,8 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     sparse_names = [n for n in M.expand(sparse) if n in names] if sparse else []
     variant_s = 0.0
     notes = []
-    split = list((fileio.read_yaml(data / "splits.yaml") or {}).get("test") or [])
-    skipped = [s for s in split if s not in {sid for sid, _ in scenes}]
-    if skipped and not max_scenes:
-        notes.append(f"{len(skipped)} of the {len(split)} test scenes of {data} have no uncertainty outputs yet and "
-                     f"are not in this report: {', '.join(skipped)}.")
+    if not max_scenes:
+        notes += missing_scene_notes(data, {sid for sid, _ in scenes})
     notes += built_unlike_default(scenes)
     if sparse_names:
         root = Path(variants) if variants else Path("reports") / ".variants" / data.resolve().name

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from aclkit import build, cli, fileio
-from aclkit.scene_format import is_complete
+from aclkit.scene_format import is_complete, read_build_failure
 
 FAKE_BUILDER = textwrap.dedent('''
     """A stand-in scene builder for driver tests: writes a scene, optionally dies half-way."""
@@ -106,8 +106,11 @@ def test_a_failed_later_stage_resumes_without_redoing_earlier_ones(tmp_path, fak
     assert [(r.status, r.detail) for r in first] == [("failed", "scan: no luck")]
     partial = out / "scenes" / ".tiny-train-00.partial"
     assert partial.is_dir() and not (out / "scenes" / "tiny-train-00").exists()
+    # The failure is on disk for reports (a long unattended build must not hide it) until a rerun.
+    assert read_build_failure(out / "scenes" / "tiny-train-00") == "scan: no luck"
     second = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
     assert [r.status for r in second] == ["complete"]
+    assert read_build_failure(out / "scenes" / "tiny-train-00") is None
     assert fake_builder.read_text().split() == ["tiny-train-00"]  # the scene stage ran once
     scene = out / "scenes" / "tiny-train-00"
     assert (scene / "scan.txt").is_file() and is_complete(scene)

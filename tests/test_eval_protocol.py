@@ -362,3 +362,17 @@ def test_the_report_says_which_scenes_lack_a_default_stage(tmp_path):
         scenes.append((sid, d))
     notes = built_unlike_default(scenes)
     assert len(notes) == 1 and notes[0].startswith("unlit was built without the shade stage"), notes
+
+
+def test_the_report_names_missing_test_scenes_and_why_a_build_failed(tmp_path):
+    from aclkit import fileio
+    from aclkit.scene_format import partial_folder, write_build_failure
+    from eval.cli import missing_scene_notes
+
+    fileio.write_yaml(tmp_path / "splits.yaml", {"train": [], "test": ["a", "b", "c"]})
+    partial_folder(tmp_path / "scenes" / "b").mkdir(parents=True)
+    write_build_failure(tmp_path / "scenes" / "b", "qa", "QA failed: 1 frame(s) ...")
+    notes = missing_scene_notes(tmp_path, {"a"})
+    assert len(notes) == 2 and notes[0].startswith("2 of the 3 test scenes") and notes[0].endswith(": b, c."), notes
+    assert notes[1].startswith("The build of b failed at qa: QA failed: 1 frame(s) ..."), notes
+    assert missing_scene_notes(tmp_path, {"a", "b", "c"}) == []
