@@ -95,13 +95,13 @@ def check_stream(names: list[str], poses: dict[str, np.ndarray], depths: dict[st
     return pairs
 
 
-
 def own_agreement(names: list[str], pairs: list[DepthPair]) -> dict[str, float | None]:
     """Each frame's best agreement over the frames its own points land in; None where they land in none."""
     best: dict[str, float | None] = {n: None for n in names}
     for pr in pairs:
         best[pr.a] = max(best[pr.a] or 0.0, pr.agreement)
     return best
+
 
 def consecutive_overlap(names: list[str], poses: dict[str, np.ndarray], depths: dict[str, np.ndarray],
                         intr: Intrinsics, stride: int = 4, tolerance_m: float = 0.03,

@@ -27,8 +27,8 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
 5. (d) Depth consistency (``aclkit.depth_consistency``, no texture needed):
    every overlapping pair's depths must agree under the given poses (no
    seeing through surfaces), checked both ways; a frame whose own points
-   agree with no other frame is named. Consecutive keyframes that re-observe little of each other are
-   flagged.
+   agree with no other frame is named. Consecutive keyframes that
+   re-observe little of each other are flagged.
 
 SfM needs matchable texture and overlap. When fewer than
 ``sfm_min_frames_fraction`` of the frames have ``sfm_min_matched_keypoints``

@@ -46,7 +46,6 @@ def test_right_poses_agree_and_wrong_conventions_see_through_surfaces(frames):
     assert np.median([p.agreement for p in check_stream(names, scaled, depths, intr)]) < 0.3
 
 
-
 def _facing_z_depth(centre: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Depth of a camera looking along +z (identity rotation) at a wall z = 4 behind a plate z = 2.5, |x| <= 0.4, |y| <= 0.3."""
     u, v = np.meshgrid(np.arange(intr.width) + 0.5, np.arange(intr.height) + 0.5)
@@ -78,6 +77,7 @@ def test_a_camera_behind_an_occluder_is_judged_by_its_own_points():
     moved["b"][0, 3] += 0.6
     own = own_agreement(names, check_stream(names, moved, depths, intr, stride=1))
     assert own["b"] < 0.5 and own["a"] > 0.9 and own["a2"] > 0.9, own
+
 
 def test_consecutive_overlap_is_high_for_a_turn_and_zero_for_opposite_views(frames):
     intr, names, poses, depths = frames
