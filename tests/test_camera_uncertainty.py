@@ -17,7 +17,7 @@ from policy.camera_uncertainty import (CHECKED_ICP, DEFAULT_ICP, ICP_FAILED, PAP
                                        subsample)
 from policy.renderer import scene_renderer
 from policy.stop_rule_analysis import perturb, random_rotation
-from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+from policy.synthetic_scene import SyntheticRoom
 
 # A view of the textured corner (x = 0, y = 3) of the synthetic room: two walls, floor and ceiling,
 # so every direction of motion is constrained by geometry and texture.
@@ -25,11 +25,9 @@ CORNER_VIEW = PlanarPose(1.2, 1.2, math.atan2(1.2, 1.8))
 
 
 @pytest.fixture(scope="module")
-def synthetic_scene(tmp_path_factory):
+def synthetic_scene(tmp_path_factory, copy_synthetic_room):
     """A complete synthetic scene folder inside a dataset folder (``<ds>/scenes/<id>``)."""
-    root = tmp_path_factory.mktemp("camera-uncertainty") / "scenes" / "synthetic-cu"
-    write_synthetic_scene(root, SyntheticRoom())
-    return root
+    return copy_synthetic_room(tmp_path_factory.mktemp("camera-uncertainty") / "scenes")
 
 
 @pytest.fixture(scope="module")

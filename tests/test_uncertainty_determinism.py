@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -13,19 +12,15 @@ from aclkit import uncertainty_format as uf
 from aclkit.recipe import UncertaintyParams
 from aclkit.scene_format import SceneLayout
 from policy import uncertainty_maps as um
-from policy.synthetic_scene import write_synthetic_scene
 
 TINY = UncertaintyParams(lattice_spacing_m=1.0, n_cd=3, n_wd_r=16, n_wd_p=1024, test_starts=10,
                          cd_chunk_nodes=3, wd_chunk_frames=5)
 
 
-def test_one_worker_and_two_workers_write_identical_outputs(tmp_path):
-    source = tmp_path / "source"
-    write_synthetic_scene(source)
+def test_one_worker_and_two_workers_write_identical_outputs(tmp_path, copy_synthetic_room):
     outputs = []
     for workers in (1, 2):
-        scene = tmp_path / f"workers-{workers}" / "scene"  # same name: the files mention it
-        shutil.copytree(source, scene)
+        scene = copy_synthetic_room(tmp_path / f"workers-{workers}")  # same name: the files mention it
         um.build_uncertainty(scene, TINY, seed=7, workers=workers)
         outputs.append(scene)
     one, two = outputs

@@ -24,7 +24,7 @@ from aclkit.fileio import FormatError
 from aclkit.recipe import UncertaintyParams, load_recipe, to_dict
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, write_traversable_map
 from policy import uncertainty_maps as um
-from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+from policy.synthetic_scene import SyntheticRoom
 from policy.test_starts import select_test_starts
 from policy.world_uncertainty import LeafExamples, routing_misses
 
@@ -35,10 +35,8 @@ SEED = 3
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("uncertainty") / "synthetic-half"
-    write_synthetic_scene(root)
-    return root
+def scene(tmp_path_factory, copy_synthetic_room) -> Path:
+    return copy_synthetic_room(tmp_path_factory.mktemp("uncertainty"))
 
 
 @pytest.fixture(scope="module")
