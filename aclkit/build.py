@@ -314,8 +314,12 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         try:
             problem = stage_function(stage)(spec, recipe_file, work)
         except OSError as e:  # a full disk, a vanished mount: the partial folder stays hidden, resumable
-            return SceneResult(spec.scene_id, spec.split, "failed",
-                               f"{stage}: write error {e.strerror or e} ({e.filename or work})")
+            problem = f"write error {e.strerror or e} ({e.filename or work})"
+            try:
+                write_build_failure(scene_dir, stage, problem)
+            except OSError:
+                pass  # the disk that failed the stage may refuse the record too; the result still says it
+            return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
         if problem:
             if stage == stages[0] and work.exists():
                 shutil.rmtree(work)

@@ -50,10 +50,14 @@ BUILD_FAILURE = "build_failure.json"  # in the partial folder: the stage that fa
 
 
 def write_build_failure(scene_dir: Path, stage: str, reason: str) -> None:
-    """Record in ``scene_dir``'s partial folder why its build stopped (read by reports; a rerun clears it)."""
+    """Record in ``scene_dir``'s partial folder why its build stopped (read by reports; a rerun clears it).
+
+    A failed first stage leaves the partial folder holding only this record:
+    the next build starts that folder clean.
+    """
     work = partial_folder(scene_dir)
-    if work.is_dir():
-        fileio.write_json(work / BUILD_FAILURE, {"scene": scene_dir.name, "stage": stage, "reason": reason})
+    work.mkdir(parents=True, exist_ok=True)
+    fileio.write_json(work / BUILD_FAILURE, {"scene": scene_dir.name, "stage": stage, "reason": reason})
 
 
 def clear_build_failure(scene_dir: Path) -> None:

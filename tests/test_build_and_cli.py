@@ -70,10 +70,15 @@ def test_build_resumes_and_never_marks_a_killed_scene_complete(tmp_path, fake_bu
     assert "exit 9" in results[1].detail
     assert not (out / "scenes" / "tiny-train-01").exists()  # the partial folder never gets the final name
     assert not (out / "manifest.json").exists()  # the dataset is not complete
+    # A failed first stage leaves nothing of the scene, only the record of why (for the reports).
+    failure = read_build_failure(out / "scenes" / "tiny-train-01")
+    assert failure.startswith("scene: ") and "exit 9" in failure, failure
+    assert [p.name for p in (out / "scenes" / ".tiny-train-01.partial").iterdir()] == ["build_failure.json"]
 
     monkeypatch.delenv("FAKE_BUILDER_DIE")
     results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",))
     assert [r.status for r in results] == ["skipped", "complete", "skipped"]
+    assert read_build_failure(out / "scenes" / "tiny-train-01") is None
     assert fake_builder.read_text().split() == ["tiny-train-00", "tiny-train-01", "tiny-test-00", "tiny-train-01"]
     assert build.verify_dataset(out) == []
 

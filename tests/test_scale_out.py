@@ -25,7 +25,7 @@ import pytest
 from aclkit import build, fileio
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import recipe_path
-from aclkit.scene_format import is_complete
+from aclkit.scene_format import is_complete, read_build_failure
 
 STAGES = ("scene", "scan")
 NOT_BYTE_IDENTICAL = {"scene.blend"}
@@ -228,6 +228,7 @@ def test_a_full_disk_fails_the_scene_clearly_and_leaves_no_half_written_scene(tm
     scenes = tmp_path / "data" / "scenes"
     assert sorted(p.name for p in scenes.iterdir()) == [".tiny-train-00.partial", ".tiny-train-01.partial"]
     assert not (tmp_path / "data" / "manifest.json").exists()
+    assert read_build_failure(scenes / "tiny-train-00").startswith("scan: write error No space left on device")
     monkeypatch.undo()  # space again: the rerun resumes at the failed stage and completes
     results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
     assert [r.status for r in results] == ["complete", "complete"]
