@@ -238,8 +238,27 @@ def scene_fingerprint(scene_dir: Path) -> dict[str, str]:
             "test_starts": _file_digest(layout.test_starts), "relocaliser": _file_digest(layout.relocaliser)}
 
 
+# Settings added after results were first written, with the value that gives the earlier behaviour: left out
+# of the key while they hold it, so adding a switch does not invalidate (and rerun) every finished result.
+KEY_OMITTED_AT_DEFAULT: dict[tuple[str, ...], Any] = {
+    ("env", "observation", "motion_feedback"): False,
+}
+
+
+def _without_late_defaults(record: dict[str, Any]) -> dict[str, Any]:
+    out = json.loads(json.dumps(record, default=str))  # a deep copy in JSON form
+    for path, default in KEY_OMITTED_AT_DEFAULT.items():
+        parent = out
+        for key in path[:-1]:
+            parent = parent.get(key) if isinstance(parent, dict) else None
+        if isinstance(parent, dict) and path[-1] in parent and parent[path[-1]] == default:
+            del parent[path[-1]]
+    return out
+
+
 def settings_key(record: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """What a results file was computed with, as a short hash of ``record`` (method, env, protocol, scene, starts)."""
+    return hashlib.sha256(json.dumps(_without_late_defaults(record), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def plan_units(scenes: dict[str, list[tuple[str, Path]]], methods: Sequence[str], config: EvalConfig,

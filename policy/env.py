@@ -519,10 +519,10 @@ class ActiveLocalizationEnv(gym.Env):
             info["lattice_index"] = p.lattice_index
         return info
 
-    def _observe(self) -> dict[str, np.ndarray]:
+    def _observe(self, last_action: int | None = None, collided: bool = False) -> dict[str, np.ndarray]:
         p = self._perception
         assert p is not None
-        return self._observer.observe(p.estimate, p.points_cam, p.cu_deg, p.cu_cm)
+        return self._observer.observe(p.estimate, p.points_cam, p.cu_deg, p.cu_cm, last_action, collided)
 
     def scene_maps(self) -> SceneMaps:
         """The static maps of the current episode's scene (window, U_cd, points)."""
@@ -593,7 +593,7 @@ class ActiveLocalizationEnv(gym.Env):
         info = self._info(collided)
         if terminated:
             reward += c.success_reward if info["success"] else -c.false_stop_penalty
-        return self._observe(), float(reward), terminated, truncated, info
+        return self._observe(action, collided), float(reward), terminated, truncated, info
 
     def render(self):
         """rgb_array: the top view (U_cd grey, off-map black, truth red, estimate green), 4x upscaled."""

@@ -26,7 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from policy.observations import CU_KEY, CU_MAX, MAP_KEY, POINTS_KEY, VALID_KEY
+from policy.observations import CU_KEY, CU_MAX, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,9 @@ class ACLFeatures(BaseFeaturesExtractor):
     def __init__(self, observation_space: spaces.Dict, cnn_channels=(32, 64, 128, 128, 256, 256),
                  map_features: int = 64, point_mlp=(64, 128, 64), cu_features: int = 16, norm_groups: int = 8):
         has_map, has_points = MAP_KEY in observation_space.spaces, POINTS_KEY in observation_space.spaces
-        dim = (map_features if has_map else 0) + (point_mlp[-1] if has_points else 0) + (cu_features or 3)
+        self.has_motion = MOTION_KEY in observation_space.spaces
+        scalars = 3 + (observation_space[MOTION_KEY].shape[0] if self.has_motion else 0)
+        dim = (map_features if has_map else 0) + (point_mlp[-1] if has_points else 0) + (cu_features or scalars)
         super().__init__(observation_space, features_dim=dim)
         self.cnn = None
         if has_map:
@@ -105,7 +107,7 @@ class ACLFeatures(BaseFeaturesExtractor):
                 raise ValueError(f"camera map must be (3, S, S), got {shape}")
             self.cnn = MapCNN(shape[1], tuple(cnn_channels), map_features, norm_groups)
         self.pointnet = PointNet(observation_space[POINTS_KEY].shape[1], tuple(point_mlp)) if has_points else None
-        self.cu = nn.Sequential(nn.Linear(3, cu_features), nn.ReLU()) if cu_features else nn.Identity()
+        self.cu = nn.Sequential(nn.Linear(scalars, cu_features), nn.ReLU()) if cu_features else nn.Identity()
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         parts = []
@@ -113,7 +115,10 @@ class ACLFeatures(BaseFeaturesExtractor):
             parts.append(self.cnn(decode_map_tensor(obs[MAP_KEY].float())))
         if self.pointnet is not None:
             parts.append(self.pointnet(obs[POINTS_KEY].float()))
-        cu = torch.cat([obs[CU_KEY].float() / CU_MAX, obs[VALID_KEY].float()], dim=1)
+        scalars = [obs[CU_KEY].float() / CU_MAX, obs[VALID_KEY].float()]
+        if self.has_motion:
+            scalars.append(obs[MOTION_KEY].float())
+        cu = torch.cat(scalars, dim=1)
         parts.append(self.cu(cu))
         return torch.cat(parts, dim=1)
 

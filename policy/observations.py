@@ -19,6 +19,10 @@ with the *estimated* pose, lies within ``hit_radius_m`` of the scene point) and
 ``F_history`` (the mean of ``F_current`` over the last ``N_f`` frames; frames
 before the first one of the episode count as misses).
 
+With ``motion_feedback`` (not in the paper), ``last_motion``, ``(4,)``: the
+one-hot of the action that led to this frame (zeros at the start) and 1 if a
+wall blocked it.
+
 Stored compactly: the map as uint8 (0 = -1 off the traversable area, 1 + 254 v
 for a value v in [0, 1]; ``decode_map`` inverts it), the points as float16.
 x and y are normalised to [-1, 1] over the map window, z to [-1, 1] over the
@@ -38,8 +42,11 @@ from scipy.spatial import cKDTree
 
 from aclkit.conventions import Intrinsics
 from aclkit.scene_format import TraversableMap
+from policy.motion import ACTION_NAMES
 
 MAP_KEY, POINTS_KEY, CU_KEY, VALID_KEY = "camera_map", "world_points", "camera_uncertainty", "has_estimate"
+MOTION_KEY = "last_motion"  # with ObservationConfig.motion_feedback: the last action (one-hot) and its collision flag
+N_ACTIONS = len(ACTION_NAMES)
 CU_MAX = 100.0  # the camera uncertainty of a failed ICP or a missing estimate (deg, cm)
 MAX_SUBSAMPLES = 8  # per axis, when averaging U_cd into one map cell
 
@@ -55,6 +62,9 @@ class ObservationConfig:
     hit_frame_width: int = 80  # frame points for the hits: pixels per row (the frame subsampled to this width)
     use_camera_map: bool = True  # ablation switch: without the camera-driven map
     use_world_map: bool = True  # ablation switch: without the world-driven map
+    # Not in the paper: the last action (one-hot) and whether it was blocked by a wall. Without it a
+    # deterministic policy cannot tell that its forward step failed and keeps pushing into the wall.
+    motion_feedback: bool = False
 
     def __post_init__(self) -> None:
         if self.map_size < 64 or self.map_size % 64:
@@ -81,7 +91,18 @@ def observation_space(config: ObservationConfig) -> spaces.Dict:
         parts[POINTS_KEY] = spaces.Box(-1.0, 1.0, (p, 6), np.float16)
     parts[CU_KEY] = spaces.Box(0.0, CU_MAX, (2,), np.float32)
     parts[VALID_KEY] = spaces.Box(0.0, 1.0, (1,), np.float32)
+    if config.motion_feedback:
+        parts[MOTION_KEY] = spaces.Box(0.0, 1.0, (N_ACTIONS + 1,), np.float32)
     return spaces.Dict(parts)
+
+
+def motion_vector(action: int | None, collided: bool) -> np.ndarray:
+    """``MOTION_KEY``'s value: one-hot of the last action (all zero before the first one), then 1 if it collided."""
+    out = np.zeros(N_ACTIONS + 1, np.float32)
+    if action is not None:
+        out[int(action)] = 1.0
+    out[N_ACTIONS] = 1.0 if collided else 0.0
+    return out
 
 
 def encode_map(values: np.ndarray) -> np.ndarray:
@@ -272,11 +293,14 @@ class Observer:
         self._hits.clear()
 
     def observe(self, estimate_world_from_cam: np.ndarray | None, points_cam: np.ndarray | None,
-                cu_deg: float, cu_cm: float) -> dict[str, np.ndarray]:
+                cu_deg: float, cu_cm: float, last_action: int | None = None,
+                collided: bool = False) -> dict[str, np.ndarray]:
         """The observation of the current frame, then the frame joins the history.
 
         estimate_world_from_cam: (4, 4) hypothesis 0, or None when there is no estimate.
         points_cam: (M, 3) camera-frame points of the current frame (``frame_points``), or None.
+        last_action, collided: the step that led to this frame (None, False at the episode's start); seen
+        only with ``motion_feedback``.
         """
         if self.maps is None:
             raise RuntimeError("Observer.observe before reset")
@@ -304,6 +328,8 @@ class Observer:
         cu = np.nan_to_num(np.array([cu_deg, cu_cm], np.float32), nan=CU_MAX, posinf=CU_MAX)
         obs[CU_KEY] = np.clip(cu, 0.0, CU_MAX)
         obs[VALID_KEY] = np.array([1.0 if has else 0.0], np.float32)
+        if cfg.motion_feedback:
+            obs[MOTION_KEY] = motion_vector(last_action, collided)
         self._positions.append(position)
         self._hits.append(hits)
         return obs

@@ -23,7 +23,7 @@ from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout, TraversableMap
 from policy.env import ActiveLocalizationEnv, EnvConfig
 from policy.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, execute, intended_pose, path_is_free
-from policy.observations import CU_KEY, MAP_KEY, POINTS_KEY, VALID_KEY, decode_map
+from policy.observations import CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, decode_map
 from policy.toy_scene import ToyScene, write_toy_scene
 
 NO_NOISE = dict(sigma_position_m=0.0, sigma_yaw_deg=0.0)
@@ -277,6 +277,23 @@ def test_a_frame_without_estimate_is_handled(toy):
     obs, r, term, trunc, info = env.step(TURN_LEFT)
     assert info["estimate"] is not None and obs[VALID_KEY][0] == 1.0
     assert obs in env.observation_space
+
+
+def test_motion_feedback_shows_the_last_action_and_its_collision(toy):
+    env = make(toy, motion_feedback=True, **NO_NOISE)
+    obs, _ = env.reset(seed=0, options={"start": (3.5, 1.5, -math.pi / 2)})  # facing a wall 0.1 m ahead
+    assert obs in env.observation_space
+    np.testing.assert_array_equal(obs[MOTION_KEY], [0, 0, 0, 0])  # no action yet
+    obs, *_ = env.step(FORWARD)
+    np.testing.assert_array_equal(obs[MOTION_KEY], [1, 0, 0, 1])  # forward, blocked
+    obs, *_ = env.step(TURN_LEFT)
+    np.testing.assert_array_equal(obs[MOTION_KEY], [0, 1, 0, 0])
+    obs, *_ = env.step(TURN_RIGHT)
+    np.testing.assert_array_equal(obs[MOTION_KEY], [0, 0, 1, 0])
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs[MOTION_KEY], [0, 0, 0, 0])  # a new episode forgets the last one
+    check_env(env, skip_render_check=True)
+    assert MOTION_KEY not in make(toy).reset(seed=0)[0]  # off by default: the paper's observation
 
 
 def test_ablation_switches(toy):

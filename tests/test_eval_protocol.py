@@ -216,6 +216,26 @@ def test_parallel_run_reproduces_the_serial_run_and_reruns_skip(scene, tmp_path)
     assert _comparable(other, ["random"]) != _comparable(serial, ["random"])
 
 
+def test_a_setting_added_later_keeps_the_keys_of_finished_results_at_its_old_default():
+    from policy.env import EnvConfig
+
+    record = {"method": {"name": "random"}, "env": dataclasses.asdict(EnvConfig()), "starts": [[0.0, 1.0, 2.0]]}
+    for path, default in P.KEY_OMITTED_AT_DEFAULT.items():  # each names a real setting whose default is that value
+        node = {"env": dataclasses.asdict(EnvConfig())}
+        for key in path:
+            node = node[key]
+        assert node == default, path
+    before = json.loads(json.dumps(record))
+    del before["env"]["observation"]["motion_feedback"]  # a record written before the switch existed
+    assert P.settings_key(record) == P.settings_key(before)
+    on = json.loads(json.dumps(record))
+    on["env"]["observation"]["motion_feedback"] = True
+    assert P.settings_key(on) != P.settings_key(record)
+    other = json.loads(json.dumps(record))
+    other["env"]["max_steps"] += 1
+    assert P.settings_key(other) != P.settings_key(record)
+
+
 def test_an_interrupted_run_resumes_from_its_finished_chunks(scene, tmp_path, monkeypatch):
     calls = {"n": 0}
     real = P.run_chunk

@@ -9,7 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
 from policy.network import ACLFeatures, MapCNN, NetworkConfig, PointNet, decode_map_tensor, policy_kwargs
-from policy.observations import (CU_KEY, MAP_KEY, POINTS_KEY, VALID_KEY, ObservationConfig, decode_map,
+from policy.observations import (CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, ObservationConfig, decode_map,
                                  encode_map, observation_space)
 
 
@@ -141,6 +141,22 @@ def test_features_see_the_camera_uncertainty_and_the_estimate_flag():
     b = pol.features_extractor(batch2)
     assert not torch.allclose(a[:, -16:], b[:, -16:])
     torch.testing.assert_close(a[:, :-16], b[:, :-16])
+
+
+@pytest.mark.parametrize("cu_features,dim", [(16, 144), (0, 128 + 7)])
+def test_features_see_the_last_motion_when_it_is_observed(cu_features, dim):
+    obs_cfg = ObservationConfig(map_size=64, n_points=64, motion_feedback=True)
+    space = observation_space(obs_cfg)
+    assert space[MOTION_KEY].shape == (4,)
+    pol = build(obs_cfg, NetworkConfig(cu_features=cu_features))
+    batch = sample_batch(space, 2)
+    batch[MOTION_KEY] = torch.tensor([[1.0, 0, 0, 1], [1.0, 0, 0, 0]])  # forward, blocked / not blocked
+    out = pol.features_extractor(batch)
+    assert out.shape == (2, dim)
+    same = {k: v[:1].expand_as(v) if k != MOTION_KEY else v for k, v in batch.items()}  # only the flag differs
+    feats = pol.features_extractor(same)
+    assert not torch.allclose(feats[0, 128:], feats[1, 128:])  # the scalar branch tells them apart
+    torch.testing.assert_close(feats[0, :128], feats[1, :128])
 
 
 def test_network_config_rejects_bad_sizes():

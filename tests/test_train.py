@@ -29,9 +29,11 @@ def tiny_config(scene: Path, total: int) -> TrainConfig:
     # No camera-driven map (no CNN) and few points keep the update cheap; the toy is solvable from the
     # camera uncertainty and the hits: turn until the heading localises. Without the exploration reward
     # every step costs the same, so the shortest episode is the best; a larger step size than the
-    # paper's (lr, clip, epochs) makes the improvement clear within 3k steps.
+    # paper's (lr, clip, epochs) makes the improvement clear within 3k steps. The last-motion input is on,
+    # as in cpu-small, so SB3's rollouts, export and reload carry it.
     env = EnvConfig(max_steps=30, start="uniform", exploration_reward=0.0,
-                    observation=ObservationConfig(n_points=64, hit_frame_width=32, use_camera_map=False))
+                    observation=ObservationConfig(n_points=64, hit_frame_width=32, use_camera_map=False,
+                                                  motion_feedback=True))
     return TrainConfig(name="toy", scenes=[str(scene)], total_timesteps=total, n_envs=4, seed=0, device="cpu",
                        torch_threads=1, checkpoint_every=512, env=env,
                        ppo=PPOConfig(learning_rate=2e-3, lr_schedule="constant", n_steps=128, batch_size=128,

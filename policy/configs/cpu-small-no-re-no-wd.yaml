@@ -32,6 +32,7 @@ env:
     map_size: 64
     n_points: 256
     hit_frame_width: 80
+    motion_feedback: true        # the last action and whether a wall blocked it (not in the paper)
     use_world_map: false          # the ablated map
 network:
   cnn_channels: [8, 16, 32, 32, 64, 64]

@@ -31,6 +31,7 @@ env:
     map_size: 64
     n_points: 256
     hit_frame_width: 80
+    motion_feedback: true        # the last action and whether a wall blocked it (not in the paper)
 network:
   cnn_channels: [8, 16, 32, 32, 64, 64]
 ppo:

@@ -8,6 +8,9 @@
 # - a terminal reward for a truly correct stop and a penalty for a false one (not in the paper, whose
 #   reward only counts steps and so pays as well for stopping on an ICP false positive);
 # - a larger PPO step (clip 0.2, lr 5e-4) and GAE lambda 0.95 for the few samples there are.
+# - the last action and whether a wall blocked it in the observation (motion_feedback, not in the paper):
+#   the checkpoint trained before it, acting on its most likely action, kept stepping into walls (it could
+#   not see that the step had failed). The shipped checkpoint predates this switch (its config has it off).
 name: cpu-small
 description: >-
   PPO on the training scenes that have their uncertainty stage (acl-synthetic train, mini train) in the
@@ -38,6 +41,7 @@ env:
     map_size: 64
     n_points: 256
     hit_frame_width: 80
+    motion_feedback: true        # the last action and whether a wall blocked it (not in the paper)
 network:
   cnn_channels: [8, 16, 32, 32, 64, 64]
 ppo:
