@@ -96,10 +96,11 @@ class ACLFeatures(BaseFeaturesExtractor):
     def __init__(self, observation_space: spaces.Dict, cnn_channels=(32, 64, 128, 128, 256, 256),
                  map_features: int = 64, point_mlp=(64, 128, 64), cu_features: int = 16, norm_groups: int = 8):
         has_map, has_points = MAP_KEY in observation_space.spaces, POINTS_KEY in observation_space.spaces
-        self.has_motion = MOTION_KEY in observation_space.spaces
-        scalars = 3 + (observation_space[MOTION_KEY].shape[0] if self.has_motion else 0)
+        has_motion = MOTION_KEY in observation_space.spaces
+        scalars = 3 + (observation_space[MOTION_KEY].shape[0] if has_motion else 0)  # U_cu (2), estimate flag
         dim = (map_features if has_map else 0) + (point_mlp[-1] if has_points else 0) + (cu_features or scalars)
         super().__init__(observation_space, features_dim=dim)
+        self.has_motion = has_motion
         self.cnn = None
         if has_map:
             shape = observation_space[MAP_KEY].shape
