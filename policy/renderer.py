@@ -74,6 +74,10 @@ def _assemble(color: np.ndarray, hit_t: np.ndarray, z_of_unit_ray: np.ndarray, i
     c = _centre_sample(supersample)
     depth = hit_t.reshape(s2, h, w)[c] * z_of_unit_ray.reshape(s2, h, w)[c]
     depth[depth > max_depth] = 0.0
+    # Rarely, a valid hit's interpolated vertex colour comes back NaN (seen in the lattice of one scene whose
+    # mesh has no degenerate triangle): black, stated here rather than left to the float-to-uint8 cast
+    # (which gives 0 on x86 too, but warns and is undefined).
+    col = np.nan_to_num(col, nan=0.0)
     return RenderedFrame(np.clip(np.rint(col), 0, 255).astype(np.uint8), depth.astype(np.float32))
 
 

@@ -175,3 +175,17 @@ def test_scene_renderer_prefers_the_lit_mesh_and_falls_back_to_the_albedo_mesh(t
     both = (lit.depth > 0) & (albedo.depth > 0)
     np.testing.assert_allclose(lit.depth[both], albedo.depth[both], atol=1e-4)
     assert both.mean() > 0.998
+
+
+def test_a_colour_that_cannot_be_interpolated_is_black_without_a_warning():
+    import warnings
+
+    from policy.renderer import _assemble
+
+    intr = Intrinsics(width=2, height=1, fx=1.0, fy=1.0, cx=1.0, cy=0.5)
+    color = np.array([[np.nan, np.nan, np.nan], [10.4, 200.0, 300.0]])  # a degenerate-triangle hit, a normal one
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        frame = _assemble(color, np.array([2.0, 3.0]), np.array([1.0, 0.5]), intr, 1, 10.0)
+    np.testing.assert_array_equal(frame.color, [[[0, 0, 0], [10, 200, 255]]])
+    np.testing.assert_allclose(frame.depth, [[2.0, 1.5]])  # the depth of the hit stays
