@@ -183,7 +183,7 @@ def test_a_colour_that_cannot_be_interpolated_is_black_without_a_warning():
     from policy.renderer import _assemble
 
     intr = Intrinsics(width=2, height=1, fx=1.0, fy=1.0, cx=1.0, cy=0.5)
-    color = np.array([[np.nan, np.nan, np.nan], [10.4, 200.0, 300.0]])  # a degenerate-triangle hit, a normal one
+    color = np.array([[np.nan, np.nan, np.nan], [10.4, 200.0, 300.0]])  # a hit whose colour came back NaN, a normal one
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         frame = _assemble(color, np.array([2.0, 3.0]), np.array([1.0, 0.5]), intr, 1, 10.0)
