@@ -109,7 +109,7 @@ def compute_metrics(res: Results, max_steps: int) -> dict[str, Any]:
         for method in res.methods(stream):
             eps = res.episodes[(stream, method)]
             overall.append({"stream": stream, "method": method, "label": label(method), **summarise(eps),
-                            "outcomes": outcomes(eps)})
+                            "outcomes": outcomes(eps), "walls": wall_pushing(eps)})
             for scene in sorted({e.scene for e in eps}):
                 per_scene.append({"stream": stream, "method": method, "scene": scene,
                                   **summarise([e for e in eps if e.scene == scene])})
@@ -144,6 +144,20 @@ def outcomes(eps: list[Episode]) -> dict[str, int]:
         else:
             out["gave_up"] += 1  # the method stopped itself on a wrong estimate (No-movement, Turn-around, ...)
     return out
+
+
+WALL_LOOP_STEPS = 10  # blocked actions among an episode's last 20 steps that count as pushing into a wall
+
+
+def wall_pushing(eps: list[Episode]) -> dict[str, int]:
+    """How much a method walks into walls: ``actions`` taken, ``blocked`` of them (a wall stopped the step),
+    ``capped`` episodes that reached the step limit, and ``wall_loops`` of those that spent at least
+    ``WALL_LOOP_STEPS`` of their last 20 actions blocked (a policy that cannot tell its step failed)."""
+    actions = [s for e in eps for s in e.steps[1:]]
+    capped = [e for e in eps if e.end_reason == "step-limit"]
+    loops = sum(sum(s.collided for s in e.steps[-20:]) >= WALL_LOOP_STEPS for e in capped)
+    return {"actions": len(actions), "blocked": sum(s.collided for s in actions), "capped": len(capped),
+            "wall_loops": loops}
 
 
 def outcome_table(metrics: dict[str, Any]) -> dict[str, Any]:
@@ -643,8 +657,8 @@ def false_stop_kinds(eps: list[Episode]) -> dict[str, int]:
 
 
 def diagnostics(res: Results) -> list[str]:
-    """Facts behind the numbers: how good the start estimates are, how often greedy descent cycles, how far
-    Scene-descent walks."""
+    """Facts behind the numbers: how good the start estimates are, how often greedy descent cycles, how
+    often a method pushes into walls, how far Scene-descent walks."""
     out = []
     # The relocaliser's start estimates: from any method that answers with it (not the Markov beliefs).
     any_eps = res.episodes.get(("dense", "no-movement")) or next(
@@ -664,6 +678,15 @@ def diagnostics(res: Results) -> list[str]:
             cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-20:]}) <= 3 for e in capped)
             out.append(f"{label(m)}: {len(capped)} of {len(eps)} episodes reach the step limit; {cyc} of them spend "
                        f"their last 20 steps on at most 3 positions (greedy descent cycling between poses).")
+    walls = []
+    for (st, m), eps in sorted(res.episodes.items(), key=lambda kv: method_order(kv[0][1])):
+        w = wall_pushing(eps) if st == "dense" else None
+        if w and w["actions"]:
+            walls.append(f"{label(m)} {100 * w['blocked'] / w['actions']:.1f}% of {w['actions']} actions, "
+                         f"{w['wall_loops']} wall loops in {w['capped']} capped episodes")
+    if walls:
+        out.append(f"Walls (actions a wall blocked; episodes at the step limit with at least {WALL_LOOP_STEPS} of "
+                   f"their last 20 actions blocked): " + "; ".join(walls) + ".")
     stopping = [e for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")
                 for e in eps]
     kinds = false_stop_kinds(stopping)

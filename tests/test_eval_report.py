@@ -110,6 +110,26 @@ def test_false_stops_are_split_by_how_wrong_the_estimate_is():
     assert false_stop_kinds(eps) == {"near": 2, "between": 1, "far": 2}
 
 
+def test_wall_pushing_counts_blocked_actions_and_wall_loops():
+    from eval.episodes import Episode, StepRecord
+    from eval.report import WALL_LOOP_STEPS, wall_pushing
+
+    def episode(blocked: list[bool], end: str):
+        steps = [StepRecord(step=i, pose=(0.0, 0.0, 0.0), estimate=None, error_deg=float("inf"),
+                            error_cm=float("inf"), success=False, coarse_success=False, cu_deg=100.0, cu_cm=100.0,
+                            confident=False, action=None if i == 0 else 0, collided=i > 0 and blocked[i - 1])
+                 for i in range(len(blocked) + 1)]
+        return Episode("learned:x", "s", 0, 0, steps, end)
+
+    pushing = episode([False] * 80 + [True] * 20, "step-limit")  # ends pushing into a wall
+    early = episode([True] * 30 + [False] * 70, "step-limit")  # its bumps are not at the end
+    edge = episode([False] * (100 - WALL_LOOP_STEPS) + [True] * WALL_LOOP_STEPS, "step-limit")
+    short = episode([True] * 15, "stop-rule")  # blocked, but stopped: not a loop
+    w = wall_pushing([pushing, early, edge, short])
+    assert w == {"actions": 315, "blocked": 20 + 30 + WALL_LOOP_STEPS + 15, "capped": 3, "wall_loops": 2}
+    assert wall_pushing([]) == {"actions": 0, "blocked": 0, "capped": 0, "wall_loops": 0}
+
+
 def test_paired_difference_resamples_the_common_starts_together():
     from eval.episodes import Episode, StepRecord, paired_difference
     from eval.report import gap_lines
