@@ -286,8 +286,10 @@ def curve_figure(metrics: dict[str, Any]) -> bytes:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
     styles = ["-", "--", "-.", ":"]
+    colours = plt.get_cmap("tab20").colors  # 20 distinct colours: the default 10 repeat with 12 methods
     for i, c in enumerate(x for x in metrics["curves"] if x["stream"] == "dense" and x["accuracy"]):
-        kw = {"label": label(c["method"]), "ls": styles[i % len(styles)], "lw": 1.6}
+        kw = {"label": label(c["method"]), "ls": styles[i % len(styles)], "lw": 1.6,
+              "color": colours[(2 * i) % 20 + (2 * i) // 20 % 2]}  # the dark shades first, then the light
         axes[0].plot(c["limit"], c["accuracy"], **kw)
         axes[1].plot(c["limit"], c["coarse_accuracy"], **kw)
     for ax, title in zip(axes, ("5 cm / 5°", "20 cm / 90°")):
@@ -295,7 +297,7 @@ def curve_figure(metrics: dict[str, Any]) -> bytes:
         ax.set_title(f"accuracy at {title}")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (%)")
-    axes[1].legend(fontsize=8, loc="lower right")
+    axes[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))  # beside the plots, not over them
     return _png(fig)
 
 

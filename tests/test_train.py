@@ -12,7 +12,7 @@ import pytest
 
 from aclkit.fileio import FormatError
 from policy.env import ActiveLocalizationEnv, EnvConfig
-from policy.observations import ObservationConfig
+from policy.observations import MOTION_KEY, ObservationConfig
 from policy.toy_scene import ToyScene, write_toy_scene
 from policy.train import (CONFIG_DIR, PPOConfig, TrainConfig, available_configs, config_from_dict, config_to_dict,
                           latest_checkpoint, load_config, load_policy, resolve_scenes, scene_stages, train)
@@ -185,13 +185,15 @@ def test_comparison_agents_on_the_toy_scene(toy):
     assert summarise(again)["episodes"] == 6
 
 
-def test_the_shipped_checkpoint_loads_and_acts(toy):
-    path = REPO / "policy" / "artifacts" / "policy-cpu-small.zip"
+@pytest.mark.parametrize("name", ["cpu-small", "cpu-small-no-re"])
+def test_the_shipped_checkpoint_loads_and_acts(toy, name):
+    path = REPO / "policy" / "artifacts" / f"policy-{name}.zip"
     assert path.stat().st_size < 5_000_000
     policy = load_policy(path)
-    assert policy.config.name == "cpu-small" and policy.meta["timesteps"] >= 50_000
+    assert policy.config.name == name and policy.meta["timesteps"] >= 50_000
     env = ActiveLocalizationEnv([toy.root], config=policy.env_config)  # its observation sizes
     obs, _ = env.reset(seed=0)
+    assert (MOTION_KEY in obs) == policy.env_config.observation.motion_feedback  # trained with what it is fed
     assert policy.act(obs) in (0, 1, 2)
     batch = {k: np.stack([v, v]) for k, v in obs.items()}
     assert policy.act_batch(batch).shape == (2,)

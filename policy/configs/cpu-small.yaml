@@ -1,5 +1,5 @@
 # The shipped checkpoint's run (policy/artifacts/policy-cpu-small.zip): PPO in the cached (pose-lattice)
-# mode; 150k steps at ~40 steps/s take about 65 minutes on a 2-core machine that is also building scenes.
+# mode; 150k steps at ~35 steps/s took 71 minutes on a 2-core machine with a second run (an ablation) beside it.
 #
 # Smaller than the paper on purpose, and only here (paper.yaml is the paper's scale):
 # - 64 x 64 map (the smallest the six 2x2 poolings allow) and 256 world-driven points;
@@ -10,7 +10,7 @@
 # - a larger PPO step (clip 0.2, lr 5e-4) and GAE lambda 0.95 for the few samples there are.
 # - the last action and whether a wall blocked it in the observation (motion_feedback, not in the paper):
 #   the checkpoint trained before it, acting on its most likely action, kept stepping into walls (it could
-#   not see that the step had failed). The shipped checkpoint predates this switch (its config has it off).
+#   not see that the step had failed); with it, that policy's accuracy rose from 38 % to 56 % (artifacts README).
 name: cpu-small
 description: >-
   PPO on the training scenes that have their uncertainty stage (acl-synthetic train, mini train) in the
