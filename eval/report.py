@@ -286,10 +286,11 @@ def curve_figure(metrics: dict[str, Any]) -> bytes:
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
     styles = ["-", "--", "-.", ":"]
-    colours = plt.get_cmap("tab20").colors  # 20 distinct colours: the default 10 repeat with 12 methods
+    tab20 = plt.get_cmap("tab20").colors  # 20 distinct colours (the default 10 repeat with 12 methods):
+    colours = tab20[0::2] + tab20[1::2]  # the dark shades first, then the light
     for i, c in enumerate(x for x in metrics["curves"] if x["stream"] == "dense" and x["accuracy"]):
         kw = {"label": label(c["method"]), "ls": styles[i % len(styles)], "lw": 1.6,
-              "color": colours[(2 * i) % 20 + (2 * i) // 20 % 2]}  # the dark shades first, then the light
+              "color": colours[i % len(colours)]}
         axes[0].plot(c["limit"], c["accuracy"], **kw)
         axes[1].plot(c["limit"], c["coarse_accuracy"], **kw)
     for ax, title in zip(axes, ("5 cm / 5°", "20 cm / 90°")):
