@@ -185,7 +185,14 @@ def test_comparison_agents_on_the_toy_scene(toy):
     assert summarise(again)["episodes"] == 6
 
 
-@pytest.mark.parametrize("name", ["cpu-small", "cpu-small-no-re"])
+SHIPPED = sorted(p.stem.removeprefix("policy-") for p in (REPO / "policy" / "artifacts").glob("policy-*.zip"))
+
+
+def test_the_cpu_small_policy_and_its_ablations_are_shipped():
+    assert {"cpu-small", "cpu-small-no-re", "cpu-small-no-re-no-cd", "cpu-small-no-re-no-wd"} <= set(SHIPPED)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_the_shipped_checkpoint_loads_and_acts(toy, name):
     path = REPO / "policy" / "artifacts" / f"policy-{name}.zip"
     assert path.stat().st_size < 5_000_000
