@@ -146,16 +146,17 @@ def outcomes(eps: list[Episode]) -> dict[str, int]:
     return out
 
 
-WALL_LOOP_STEPS = 10  # blocked actions among an episode's last 20 steps that count as pushing into a wall
+TAIL_STEPS = 20  # the window of an episode's last actions in which the diagnostics look for loops
+WALL_LOOP_STEPS = 10  # blocked actions among those that count as pushing into a wall
 
 
 def wall_pushing(eps: list[Episode]) -> dict[str, int]:
     """How much a method walks into walls: ``actions`` taken, ``blocked`` of them (a wall stopped the step),
     ``capped`` episodes that reached the step limit, and ``wall_loops`` of those that spent at least
-    ``WALL_LOOP_STEPS`` of their last 20 actions blocked (a policy that cannot tell its step failed)."""
+    ``WALL_LOOP_STEPS`` of their last ``TAIL_STEPS`` actions blocked (a policy that cannot tell its step failed)."""
     actions = [s for e in eps for s in e.steps[1:]]
     capped = [e for e in eps if e.end_reason == "step-limit"]
-    loops = sum(sum(s.collided for s in e.steps[-20:]) >= WALL_LOOP_STEPS for e in capped)
+    loops = sum(sum(s.collided for s in e.steps[-TAIL_STEPS:]) >= WALL_LOOP_STEPS for e in capped)
     return {"actions": len(actions), "blocked": sum(s.collided for s in actions), "capped": len(capped),
             "wall_loops": loops}
 
@@ -678,9 +679,9 @@ def diagnostics(res: Results) -> list[str]:
         eps = res.episodes.get(("dense", m), [])
         capped = [e for e in eps if e.end_reason == "step-limit"]
         if capped:
-            cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-20:]}) <= 3 for e in capped)
+            cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-TAIL_STEPS:]}) <= 3 for e in capped)
             out.append(f"{label(m)}: {len(capped)} of {len(eps)} episodes reach the step limit; {cyc} of them spend "
-                       f"their last 20 steps on at most 3 positions (greedy descent cycling between poses).")
+                       f"their last {TAIL_STEPS} steps on at most 3 positions (greedy descent cycling between poses).")
     walls = []
     for (st, m), eps in sorted(res.episodes.items(), key=lambda kv: method_order(kv[0][1])):
         w = wall_pushing(eps) if st == "dense" else None
@@ -689,7 +690,7 @@ def diagnostics(res: Results) -> list[str]:
                          f"{w['wall_loops']} wall loops in {w['capped']} capped episodes")
     if walls:
         out.append(f"Walls (actions a wall blocked; episodes at the step limit with at least {WALL_LOOP_STEPS} of "
-                   f"their last 20 actions blocked): " + "; ".join(walls) + ".")
+                   f"their last {TAIL_STEPS} actions blocked): " + "; ".join(walls) + ".")
     stopping = [e for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")
                 for e in eps]
     kinds = false_stop_kinds(stopping)
