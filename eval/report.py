@@ -545,7 +545,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
             "stop rule see coarser changes than live perception would; `--mode live` renders, localises and "
             "runs ICP at every pose instead (about 0.1-0.4 s per frame here).")
     all_notes = [LOOKAHEAD_NOTE] + mode_note + list(notes or []) + missing
-    gap = gap_lines(metrics) + diagnostics(res)
+    gap = gap_lines(metrics) + diagnostics(res, metrics)
     fig_dir = out / "figures"
     for f in figures + [f for fs in scene_figs.values() for f in fs]:
         with fileio.atomic_path(fig_dir / f"{f.name}.png") as tmp:
@@ -660,9 +660,9 @@ def false_stop_kinds(eps: list[Episode]) -> dict[str, int]:
     return out
 
 
-def diagnostics(res: Results) -> list[str]:
+def diagnostics(res: Results, metrics: dict[str, Any]) -> list[str]:
     """Facts behind the numbers: how good the start estimates are, how often greedy descent cycles, how
-    often a method pushes into walls, how far Scene-descent walks."""
+    often a method pushes into walls (the ``walls`` of ``metrics``' overall rows), how far Scene-descent walks."""
     out = []
     # The relocaliser's start estimates: from any method that answers with it (not the Markov beliefs).
     any_eps = res.episodes.get(("dense", "no-movement")) or next(
@@ -679,14 +679,15 @@ def diagnostics(res: Results) -> list[str]:
         eps = res.episodes.get(("dense", m), [])
         capped = [e for e in eps if e.end_reason == "step-limit"]
         if capped:
-            cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-TAIL_STEPS:]}) <= 3 for e in capped)
+            cyc = sum(len({(round(s.pose[0], 1), round(s.pose[1], 1)) for s in e.steps[-TAIL_STEPS:]}) <= 3
+                      for e in capped)
             out.append(f"{label(m)}: {len(capped)} of {len(eps)} episodes reach the step limit; {cyc} of them spend "
                        f"their last {TAIL_STEPS} steps on at most 3 positions (greedy descent cycling between poses).")
     walls = []
-    for (st, m), eps in sorted(res.episodes.items(), key=lambda kv: method_order(kv[0][1])):
-        w = wall_pushing(eps) if st == "dense" else None
-        if w and w["actions"]:
-            walls.append(f"{label(m)} {100 * w['blocked'] / w['actions']:.1f}% of {w['actions']} actions, "
+    for row in metrics["overall"]:  # already in method order
+        w = row["walls"]
+        if row["stream"] == "dense" and w["actions"]:
+            walls.append(f"{row['label']} {100 * w['blocked'] / w['actions']:.1f}% of {w['actions']} actions, "
                          f"{w['wall_loops']} wall loops in {w['capped']} capped episodes")
     if walls:
         out.append(f"Walls (actions a wall blocked; episodes at the step limit with at least {WALL_LOOP_STEPS} of "

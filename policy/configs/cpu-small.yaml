@@ -10,7 +10,8 @@
 # - a larger PPO step (clip 0.2, lr 5e-4) and GAE lambda 0.95 for the few samples there are.
 # - the last action and whether a wall blocked it in the observation (motion_feedback, not in the paper):
 #   the checkpoint trained before it, acting on its most likely action, kept stepping into walls (it could
-#   not see that the step had failed); with it, that policy's accuracy rose from 38 % to 56 % on test-00..11 (artifacts README).
+#   not see that the step had failed); with it, that policy's accuracy rose from 38 % to 56 % on test-00..11
+#   (artifacts README).
 name: cpu-small
 description: >-
   PPO on the training scenes that have their uncertainty stage (acl-synthetic train, mini train) in the
