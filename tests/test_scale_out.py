@@ -237,13 +237,16 @@ def test_a_full_disk_fails_the_scene_clearly_and_leaves_no_half_written_scene(tm
 
 def test_the_kill_watchers_spare_processes_that_are_not_the_tests(tmp_path):
     """The watchers find their victims by name; a user's own build beside the suite must not be one."""
-    nap = [sys.executable, "-c", "import time; time.sleep(60)"]
-    ours, other = subprocess.Popen(nap + [str(tmp_path / "data")]), subprocess.Popen(nap + ["elsewhere"])
+    nap = [sys.executable, "-c", "import time; print('up', flush=True); time.sleep(60)"]
+    ours, other = (subprocess.Popen(nap + [arg], stdout=subprocess.PIPE, text=True)
+                   for arg in (str(tmp_path / "data"), "elsewhere"))
     try:
+        # Until a child has exec'd, its /proc cmdline is still pytest's; under load that window is long.
+        assert ours.stdout.readline() == other.stdout.readline() == "up\n"
         assert _started_under(ours.pid, tmp_path, generations=1)
         assert not _started_under(other.pid, tmp_path)
     finally:
-        ours.kill()
-        other.kill()
-        ours.wait()
-        other.wait()
+        for child in (ours, other):
+            child.kill()
+            child.wait()
+            child.stdout.close()
