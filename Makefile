@@ -21,6 +21,8 @@ DATA ?= data/mini
 METHODS ?= all
 WORKERS ?=
 STOP_RULE ?=
+SPARSE ?=
+SCENES ?=
 BENCH ?=
 MAP ?=
 QUERY ?=
@@ -35,7 +37,7 @@ help:
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
 	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
-	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=ambiguity-motion]  baselines + policies -> OUT/report.html"
+	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n]  baselines + policies -> OUT/report.html"
 	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
 	@echo "make train [CONFIG=cpu-small]                   PPO on the policy/configs/<CONFIG>.yaml run -> runs/<name>/ (resumes)"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
@@ -73,7 +75,7 @@ forest: install
 	$(PY) -m policy.forest
 
 eval: install
-	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE))
+	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES))
 
 # The zip bundles a copy of aclkit/, pipeline/, policy/ and the wheels the stages import
 # (blender_addon/build_addon.py says which and why); it installs offline.

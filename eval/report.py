@@ -115,7 +115,27 @@ def compute_metrics(res: Results, max_steps: int) -> dict[str, Any]:
                                   **summarise([e for e in eps if e.scene == scene])})
             curves.append({"stream": stream, "method": method, **accuracy_curve(eps, max_steps)})
     return {"overall": overall, "per_scene": per_scene, "curves": curves,
-            "learned_vs_best_baseline": learned_vs_best_baseline(res, overall)}
+            "learned_vs_best_baseline": learned_vs_best_baseline(res, overall),
+            "dense_vs_sparse": dense_vs_sparse(res, max_steps)}
+
+
+def dense_vs_sparse(res: Results, max_steps: int) -> list[dict[str, Any]]:
+    """Each method run on both streams, over the starts it ran on both: sparse variants are usually built for
+    a few scenes only, and the dense rows over every scene would compare different (and differently hard)
+    starts. Accuracy on each stream, the paired sparse-minus-dense difference and both curves."""
+    rows = []
+    for method in res.methods("sparse"):
+        by_stream = {s: res.episodes.get((s, method), []) for s in ("dense", "sparse")}
+        common = set.intersection(*({(e.scene, e.start_index) for e in eps} for eps in by_stream.values()))
+        if not common:
+            continue
+        pair = {s: [e for e in eps if (e.scene, e.start_index) in common] for s, eps in by_stream.items()}
+        rows.append({"method": method, "label": label(method), "starts": len(common),
+                     "scenes": sorted({scene for scene, _ in common}),
+                     **{s: summarise(eps) for s, eps in pair.items()},
+                     "sparse_minus_dense": paired_difference(pair["sparse"], pair["dense"]),
+                     "curves": {s: accuracy_curve(eps, max_steps) for s, eps in pair.items()}})
+    return rows
 
 
 def learned_vs_best_baseline(res: Results, overall: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -192,18 +212,21 @@ def main_tables(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
         coarse["rows"].append([r["label"], _fmt(r["coarse_accuracy"]), _fmt(r["coarse_steps"]), pa, ps,
                                str(r["episodes"])])
     tables = {"Fine-scale accuracy, 5 cm / 5°": fine, "Coarse-scale accuracy, 20 cm / 90°": coarse}
-    streams = sorted({r["stream"] for r in metrics["overall"]})
-    if len(streams) > 1:
-        both = {"header": ["Data", "Method", "Acc (%)", "#steps", "Paper Acc (%)", "Paper #steps", "Episodes"],
-                "rows": []}
-        sparse_methods = {r["method"] for r in metrics["overall"] if r["stream"] == "sparse"}
+    pairs = metrics.get("dense_vs_sparse") or []
+    if pairs:
+        both = {"header": ["Data", "Method", "Acc (%)", "#steps", "Paper Acc (%)", "Paper #steps", "Starts",
+                           "Sparse - dense (points, 95% interval)"], "rows": []}
         for stream in ("dense", "sparse"):
-            for r in metrics["overall"]:
-                if r["stream"] == stream and r["method"] in sparse_methods:
-                    pa, ps = _paper(M.PAPER_FINE if stream == "dense" else M.PAPER_SPARSE, r["method"])
-                    both["rows"].append([stream.capitalize(), r["label"], _fmt(r["accuracy"]), _fmt(r["steps"]),
-                                         pa, ps, str(r["episodes"])])
-        tables["Dense vs sparse basis stream, 5 cm / 5°"] = both
+            for r in pairs:
+                pa, ps = _paper(M.PAPER_FINE if stream == "dense" else M.PAPER_SPARSE, r["method"])
+                d = r["sparse_minus_dense"]
+                diff = (f"{d['difference']:+.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
+                        if stream == "sparse" and d else "")
+                both["rows"].append([stream.capitalize(), r["label"], _fmt(r[stream]["accuracy"]),
+                                     _fmt(r[stream]["steps"]), pa, ps, str(r["starts"]), diff])
+        scenes = sorted({s for r in pairs for s in r["scenes"]})
+        n = f"{len(scenes)} scene" + ("" if len(scenes) == 1 else "s")
+        tables[f"Dense vs sparse basis stream, 5 cm / 5°, the same starts on both ({n})"] = both
     return tables
 
 
@@ -304,22 +327,20 @@ def curve_figure(metrics: dict[str, Any]) -> bytes:
 
 
 def stream_curve_figure(metrics: dict[str, Any]) -> bytes | None:
-    """Dense (solid) against sparse (dashed) accuracy curves of the methods run on both streams."""
-    sparse = {c["method"]: c for c in metrics["curves"] if c["stream"] == "sparse" and c["accuracy"]}
-    if not sparse:
+    """Dense (solid) against sparse (dashed) accuracy curves of the methods run on both, over the same starts."""
+    pairs = metrics.get("dense_vs_sparse") or []
+    if not pairs:
         return None
-    dense = {c["method"]: c for c in metrics["curves"] if c["stream"] == "dense" and c["method"] in sparse}
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for i, m in enumerate(sorted(sparse, key=method_order)):
-        colour = f"C{i}"
-        if m in dense:
-            ax.plot(dense[m]["limit"], dense[m]["accuracy"], "-", color=colour, label=f"{label(m)}, dense")
-        ax.plot(sparse[m]["limit"], sparse[m]["accuracy"], "--", color=colour, label=f"{label(m)}, sparse")
+    for i, r in enumerate(pairs):
+        for stream, style in (("dense", "-"), ("sparse", "--")):
+            c = r["curves"][stream]
+            ax.plot(c["limit"], c["accuracy"], style, color=f"C{i}", label=f"{r['label']}, {stream}")
     ax.set_xlabel("maximum step length")
     ax.set_ylabel("accuracy at 5 cm / 5° (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))  # beside the plot, not over it
     return _png(fig)
 
 
@@ -501,7 +522,8 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
     sparse_png = stream_curve_figure(metrics)
     if sparse_png:
         figures.append(Figure("curve-dense-sparse", "Accuracy against the maximum step length: dense (solid) and "
-                                                    "sparse (dashed) basis stream.", sparse_png))
+                                                    "sparse (dashed) basis stream, the same starts on both.",
+                                  sparse_png))
     scene_figs: dict[str, list[Figure]] = {}
     dense_methods = res.methods("dense")
     frame_method = next((m for m in dense_methods if M.is_learned(m)), None) or \

@@ -189,3 +189,36 @@ def test_cost_adds_up_over_the_episodes_and_the_runs_that_made_them(tmp_path):
     assert any("from 2 runs, together 1.00 hours of wall time (300 episodes" in x for x in lines)
     run_file.write_text("{not json")
     assert len(run_history(run_file, second)) == 1  # a damaged record starts again, it does not stop the report
+
+
+def test_dense_vs_sparse_compares_the_same_starts():
+    """Sparse variants exist for a few scenes: the dense rows beside them must be over those starts only."""
+    from eval.episodes import Episode, StepRecord
+    from eval.report import Results, compute_metrics, main_tables
+
+    def episode(scene, start, ok):
+        step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=0.0,
+                          error_cm=0.0 if ok else 50.0, success=ok, coarse_success=ok, cu_deg=1.0, cu_cm=1.0,
+                          confident=True)
+        return Episode("random", scene, start, 0, [step], "stop-rule")
+
+    res = Results()
+    # Dense: an easy scene "a" (all 10 localised) and a hard one "b" (none); sparse only on "a", 8 of 10.
+    res.episodes[("dense", "random")] = [episode("a", i, True) for i in range(10)] + \
+        [episode("b", i, False) for i in range(10)]
+    res.episodes[("sparse", "random")] = [episode("a", i, i < 8) for i in range(10)]
+    res.episodes[("dense", "no-movement")] = [episode("a", i, False) for i in range(10)]  # not run sparse
+    metrics = compute_metrics(res, max_steps=5)
+    assert next(r for r in metrics["overall"] if r["stream"] == "dense" and r["method"] == "random")[
+        "accuracy"] == 50.0  # over both scenes
+    (pair,) = metrics["dense_vs_sparse"]
+    assert pair["method"] == "random" and pair["starts"] == 10 and pair["scenes"] == ["a"]
+    assert pair["dense"]["accuracy"] == 100.0 and pair["sparse"]["accuracy"] == 80.0
+    assert pair["sparse_minus_dense"]["difference"] == pytest.approx(-20.0)
+    assert pair["curves"]["dense"]["accuracy"][0] == 100.0 and pair["curves"]["sparse"]["accuracy"][0] == 80.0
+    title, table = next((k, v) for k, v in main_tables(metrics).items() if k.startswith("Dense vs sparse"))
+    assert title.endswith("the same starts on both (1 scene)")
+    dense_row, sparse_row = table["rows"]
+    assert dense_row[:3] == ["Dense", dense_row[1], "100.00"] and dense_row[6] == "10" and dense_row[7] == ""
+    assert sparse_row[2] == "80.00" and sparse_row[7].startswith("-20.0 [")
+    assert compute_metrics(Results(), 5)["dense_vs_sparse"] == []  # no sparse run: no table
