@@ -219,6 +219,6 @@ def test_dense_vs_sparse_compares_the_same_starts():
     title, table = next((k, v) for k, v in main_tables(metrics).items() if k.startswith("Dense vs sparse"))
     assert title.endswith("the same starts on both (1 scene)")
     dense_row, sparse_row = table["rows"]
-    assert dense_row[:3] == ["Dense", dense_row[1], "100.00"] and dense_row[6] == "10" and dense_row[7] == ""
+    assert dense_row[:3] == ["Dense", "Random", "100.00"] and dense_row[6] == "10" and dense_row[7] == ""
     assert sparse_row[2] == "80.00" and sparse_row[7].startswith("-20.0 [")
     assert compute_metrics(Results(), 5)["dense_vs_sparse"] == []  # no sparse run: no table
