@@ -72,7 +72,7 @@ relocalise: install
 
 forest: install
 	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train
-	$(PY) -m policy.forest
+	$(PY) -m policy.relocaliser.forest
 
 eval: install
 	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES))
@@ -82,10 +82,10 @@ eval: install
 addon: install
 	$(PY) blender_addon/build_addon.py
 
-# PPO training (policy/train.py): TensorBoard logs, checkpoints and the exported policy in runs/<name>/;
+# PPO training (policy/agent/train.py): TensorBoard logs, checkpoints and the exported policy in runs/<name>/;
 # rerunning resumes from the newest checkpoint.
 train: install
-	$(PY) -m policy.train --config $(CONFIG)
+	$(PY) -m policy.agent.train --config $(CONFIG)
 
 clean-venv:
 	rm -rf $(VENV)

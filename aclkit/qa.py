@@ -64,7 +64,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import pycolmap
@@ -72,6 +72,7 @@ import pycolmap
 from aclkit import depth_consistency, fileio
 from aclkit.conventions import Intrinsics, invert_pose, rotation_error_deg
 from aclkit.fileio import FormatError
+from aclkit import recipe as recipes
 from aclkit.recipe import QAParams, from_dict, validate_qa
 from aclkit.scene_format import SceneLayout, frame_paths, list_frames, read_intrinsics
 
@@ -863,3 +864,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     s.add_argument("--overwrite", action="store_true", help="recompute even if a report exists")
     s.set_defaults(func=cmd_qa)
     return s
+
+
+def stage_qa(spec: Any, recipe_file: Path, work: Path) -> str | None:
+    """Validate the dense basis stream's poses (pycolmap + depth consistency); a failed QA fails the scene."""
+    layout = SceneLayout(work)
+    plan = fileio.read_json(layout.scan_plan)
+    report = run_qa(layout.stream(plan["stream"]), layout.qa, recipes.load_recipe(recipe_file).qa)
+    return None if report.passed else "QA failed: " + "; ".join(report.reasons)

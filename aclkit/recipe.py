@@ -188,7 +188,7 @@ class SensorParams:
 
 @dataclass
 class UncertaintyParams:
-    """Scene-uncertainty maps and test starts (``policy.uncertainty_maps``, the ``uncertainty`` stage).
+    """Scene-uncertainty maps and test starts (``policy.scene_uncertainty.stage``, the ``uncertainty`` stage).
 
     Metres, centimetres, degrees, counts. The paper's values: N_cd = 12 headings,
     lambda_cd = 5 cm / 5 deg, N_wd_r = 1000 frames, lambda_wd = 5 cm,

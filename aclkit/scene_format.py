@@ -145,7 +145,7 @@ class SceneLayout:
 
     @property
     def relocaliser(self) -> Path:
-        """The forest relocaliser adapted to the dense basis stream (``policy.relocaliser`` .npz)."""
+        """The forest relocaliser adapted to the dense basis stream (``policy.relocaliser.relocaliser`` .npz)."""
         return self.root / "relocaliser" / "model.npz"
 
     @property

@@ -1,6 +1,6 @@
 """Readers and writers of a scene's uncertainty stage outputs (``<scene>/uncertainty/``, ``test_starts.txt``).
 
-The stage itself lives in ``policy.uncertainty_maps``; this module holds only
+The stage itself lives in ``policy.scene_uncertainty.stage``; this module holds only
 the file format (numpy, no renderer or relocaliser imports), so the
 environment and the evaluation can read the maps cheaply. The written
 specification is ``datasets/FORMAT.md``.
@@ -67,7 +67,7 @@ def world_driven_path(scene_dir: Path | str) -> Path:
 
 @dataclass
 class LatticeStopEvidence:
-    """What the stop rules beyond the paper's read (``policy.camera_uncertainty.StopEvidence``), per frame.
+    """What the stop rules beyond the paper's read (``policy.camera_uncertainty.stop_rules.StopEvidence``), per frame.
 
     N nodes x K headings, R = MAX_HYPOTHESES - 1 rivals (hypotheses 1..3 of the frame).
     measured_below: the refined U_cu and the rivals were measured where hypothesis 0's U_cu (deg and cm)

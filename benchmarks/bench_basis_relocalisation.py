@@ -14,9 +14,9 @@ plan per stream, the recipe's render section changed only in the setting):
 
 * the scene's 16 basis keyframe poses, at each setting -> one relocaliser per
   setting, adapted by the same code and seeds as the dataset's relocaliser stage
-  (``policy.relocalise_tool.stage_relocaliser``: shipped forest, default config);
+  (``policy.relocaliser.tool.stage_relocaliser``: shipped forest, default config);
 * N_QUERIES query poses, uniform over the traversable map's free cells (jittered
-  within the cell, as ``policy.env`` draws starts), uniform heading, the agent's
+  within the cell, as ``policy.agent.env`` draws starts), uniform heading, the agent's
   level camera at 1 m -> rendered at each setting.
 
 Every relocaliser localises every query set: the 2x2 {R_chosen, R_64} x
@@ -94,7 +94,7 @@ def work_dir() -> Path:
 def query_poses(tmap, n: int, seed: int) -> list[np.ndarray]:
     """``n`` level camera poses at 1 m: a uniform free cell, jittered within it, uniform heading.
 
-    The same draw as ``policy.env``'s random starts (there from the env's rng).
+    The same draw as ``policy.agent.env``'s random starts (there from the env's rng).
     """
     rng = np.random.default_rng(seed)
     rows, cols = np.nonzero(tmap.free)
@@ -212,8 +212,8 @@ def read_frames(stream: Path, n: int | None) -> tuple:
 def localise_all(work: Path, pairs: list[tuple[str, str]], scene_seed: int, n_queries: int,
                  n_keys: int | None) -> dict:
     """errors[(r, q)] = one (rot deg, trans cm) pair of arrays over queries per adaptation seed."""
-    from policy.forest import DEFAULT_FOREST, Forest
-    from policy.relocaliser import Relocaliser
+    from policy.relocaliser.forest import DEFAULT_FOREST, Forest
+    from policy.relocaliser.relocaliser import Relocaliser
 
     forest = Forest.load(DEFAULT_FOREST)
     queries = {q: read_frames(SceneLayout(work / q).stream("queries"), n_queries) for q in {q for _, q in pairs}}

@@ -35,9 +35,10 @@ import numpy as np
 
 from aclkit.conventions import pose_error, world_from_cam_planar
 from aclkit.recipe import REPO_ROOT
-from policy.camera_uncertainty import (CHECKED_ICP, DEFAULT_ICP, PAPER_ICP, CameraUncertaintyEstimator, colored_cloud,
-                                       register)
-from policy.stop_rule_analysis import SceneSampler, perturb, random_free_pose, test_scenes
+from policy.camera_uncertainty.clouds import colored_cloud
+from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
+from policy.camera_uncertainty.icp import CHECKED_ICP, DEFAULT_ICP, PAPER_ICP, register
+from policy.camera_uncertainty.analysis import SceneSampler, perturb, random_free_pose, test_scenes
 
 N_PAIRS = 80  # half relocaliser estimates, half perturbations
 SEED = 11

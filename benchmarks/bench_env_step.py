@@ -61,7 +61,7 @@ def _run(env, n_steps: int, seed: int) -> tuple[list[float], list[PlanarPose]]:
 
 
 def _parts(env, poses: list[PlanarPose]) -> dict[str, list[float]]:
-    from policy import env as E
+    from policy.agent import env as E
 
     data = env._data[0]
     c = env.config
@@ -89,7 +89,7 @@ def _parts(env, poses: list[PlanarPose]) -> dict[str, list[float]]:
 
 
 def run() -> dict:
-    from policy.env import ActiveLocalizationEnv
+    from policy.agent.env import ActiveLocalizationEnv
 
     scene = pick_scene()
     t0 = time.perf_counter()

@@ -4,7 +4,7 @@ A small set: the heuristic baselines with per-step work (Random, Camera-descent 
 Markov and Active Markov localisation) from 16 stored test starts of one test scene, step limit 100. The scene is
 the first with uncertainty outputs (a real lattice) of acl-synthetic-test-00 (the full split's kind of scene:
 longer episodes, so the start-up cost weighs less) and data/mini's test scene, otherwise the rule-made oracle
-scene (``eval.oracle_scene``). Both runs must give identical episodes (seeded per start,
+scene (``policy.fixtures.oracle_scene``). Both runs must give identical episodes (seeded per start,
 independent of the worker count); the ratio serial / parallel wall time is the speed-up of 2 workers, which on
 a 2-core machine bounds what the full test split gains. Spawned workers pay their imports and scene loading
 once (measured separately); on the full split (thousands of episodes) that cost vanishes.
@@ -50,7 +50,7 @@ def run() -> dict:
             (d, kind), = ready[:1]
             scene = (d.name, d)
         else:
-            from eval.oracle_scene import build_oracle_scene
+            from policy.fixtures.oracle_scene import build_oracle_scene
 
             d = build_oracle_scene(tmp / "oracle-test-00", test_starts=STARTS)
             scene, kind = (d.name, d), "oracle scene (no processed acl-synthetic or mini test scene)"

@@ -35,10 +35,10 @@ import numpy as np
 
 from aclkit.conventions import pose_error
 from aclkit.exchange import list_7scenes_frames, read_7scenes_frame, read_7scenes_intrinsics
-from policy.forest import DEFAULT_FOREST, REDKITCHEN, load_default_forest
-from policy.relocaliser import FAST_QUERY, Relocaliser, RelocaliserConfig
-from policy.renderer import Open3DRenderer
-from policy.scene_model import FusionConfig, build_scene_model, compare_depth, read_mesh
+from policy.relocaliser.forest import DEFAULT_FOREST, REDKITCHEN, load_default_forest
+from policy.relocaliser.relocaliser import FAST_QUERY, Relocaliser, RelocaliserConfig
+from policy.scene.renderer import Open3DRenderer
+from policy.scene.model import FusionConfig, build_scene_model, compare_depth, read_mesh
 
 SEED = 0
 BASIS_STRIDE = 8  # 500 map frames / 8 -> 63; the first 60 are the 60-frame stream

@@ -54,7 +54,7 @@ def _query_poses(plan: dict, tmap, rng: np.random.Generator) -> dict[str, list[n
 
 
 def _accuracy(map_stream: Path, query: Path, out: Path) -> tuple[float, float]:
-    from policy.relocalise_tool import relocalise
+    from policy.relocaliser.tool import relocalise
 
     summary = relocalise(map_stream, query, out, seed=SEED)
     return 100.0 * summary["accuracy"]["within_5cm_5deg"], summary["query_ms_median"]
@@ -82,7 +82,7 @@ def run() -> dict:
         queries = _query_poses(plan, read_traversable_map(SceneLayout(scene).traversable_map), rng)
 
         from pipeline.vertex_lighting import shade_scene
-        from policy.renderer import MitsubaRenderer, scene_renderer
+        from policy.scene.renderer import MitsubaRenderer, scene_renderer
 
         t0 = time.perf_counter()
         shade = shade_scene(scene, spec.seed, recipe.shade)  # what the dataset's "shade" stage does

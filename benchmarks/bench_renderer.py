@@ -16,7 +16,7 @@ import numpy as np
 from aclkit.conventions import Intrinsics, PlanarPose, world_from_cam_planar
 from aclkit.fileio import write_mesh_ply
 from aclkit.synthetic import box_room
-from policy.renderer import MitsubaRenderer, Open3DRenderer
+from policy.scene.renderer import MitsubaRenderer, Open3DRenderer
 
 N_POSES = 30
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import yaml
 
-from aclkit import build, fileio
+from aclkit import fileio
+from orchestrate import build
 from aclkit.executor import ExecutorConfig
 from aclkit.recipe import recipe_path
 

@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from aclkit import build
+from orchestrate import build
 from aclkit.recipe import REPO_ROOT, load_recipe, scene_specs
 from aclkit.scene_format import SceneLayout, verify_manifest
 
@@ -58,8 +58,8 @@ def run() -> dict:
                 if problem:
                     raise RuntimeError(f"{scene_id}: stage {stage} failed: {problem}")
                 prepared[f"{stage}_stage_s"] = round(time.perf_counter() - t, 1)
-        from policy.renderer import scene_mesh_for_rendering
-        from policy.uncertainty_maps import build_uncertainty
+        from policy.scene.renderer import scene_mesh_for_rendering
+        from policy.scene_uncertainty.stage import build_uncertainty
 
         mesh = scene_mesh_for_rendering(work).name  # the lit mesh when the scene has had the shade stage
         t = time.perf_counter()

@@ -3,7 +3,7 @@
 A sidebar panel in the 3D viewport (tab "aclkit") with the recipe knobs and
 five actions: Generate scene, Show traversable map, Plan scan, Render basis
 stream, Export scene. The work is done by the same stages as ``make
-dataset`` (``aclkit.build``), each in a worker process.
+dataset`` (``orchestrate.build``), each in a worker process.
 
 Installed from the zip that ``make addon`` builds, the extension carries a
 copy of ``aclkit``, ``pipeline`` and ``policy`` in ``vendor/`` and the

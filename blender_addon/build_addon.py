@@ -8,7 +8,7 @@ Steps:
    ``policy/`` (code and shipped artifacts) and ``datasets/recipes/`` (so
    ``aclkit.recipe`` finds the recipes relative to itself, as in the repository).
 2. **Find the third-party distributions the stages load.** Starting from the
-   add-on's modules and every ``make dataset`` stage (``aclkit.build.SCENE_STAGES``),
+   add-on's modules and every ``make dataset`` stage (``aclkit.stages.SCENE_STAGES``),
    the project's modules are followed statically through every import,
    including those inside functions (the stages import Open3D, Mitsuba and
    matplotlib lazily); each third-party module so named is then imported in
@@ -50,9 +50,9 @@ from pathlib import Path
 
 ADDON = Path(__file__).resolve().parent
 REPO = ADDON.parent
-PROJECT = ("aclkit", "pipeline", "policy")
+PROJECT = ("aclkit", "pipeline", "policy", "orchestrate")
 VENDOR_DATA = {"datasets/recipes": "*.yaml", "policy/artifacts": "*"}
-ENTRY_MODULES = ("aclkit.build", "pipeline.build_scene", "pipeline.blender_scene", "pipeline.render_basis")
+ENTRY_MODULES = ("orchestrate.build", "pipeline.build_scene", "pipeline.blender_scene", "pipeline.render_basis")
 # Modules Blender itself provides (besides those the bpy wheel installs).
 BLENDER_MODULES = {"bpy", "mathutils", "bmesh", "bpy_extras", "gpu", "gpu_extras", "aud", "bl_math", "idprop",
                    "imbuf", "freestyle", "bl_ui", "bl_operators", "bl_pkg", "_bpy"}
@@ -102,8 +102,8 @@ def imports_of(path: Path, package: str) -> set[str]:
 
 
 def stage_modules() -> set[str]:
-    """Modules of ``aclkit.build.SCENE_STAGES`` (functions or "module:function" strings)."""
-    from aclkit.build import SCENE_STAGES
+    """Modules of ``aclkit.stages.SCENE_STAGES`` (functions or "module:function" strings)."""
+    from aclkit.stages import SCENE_STAGES
 
     mods = set()
     for fn in SCENE_STAGES.values():

@@ -1,19 +1,19 @@
 """Background stage jobs of the add-on: worker processes, progress, cancel, export (no bpy).
 
-The add-on runs the very stages ``make dataset`` runs (``aclkit.build.SCENE_STAGES``)
+The add-on runs the very stages ``make dataset`` runs (``aclkit.stages.SCENE_STAGES``)
 on one scene, each in its own worker process (``worker.py``), for the reasons
-``aclkit.build`` gives (bpy leaks across scenes and may crash at exit) and two
+``orchestrate.build`` gives (bpy leaks across scenes and may crash at exit) and two
 more: Blender's interface stays responsive while a stage runs, and a stage
 can be cancelled by ending its process.
 
-Folders follow ``aclkit.build`` exactly, so the two resume each other's work:
+Folders follow ``orchestrate.build`` exactly, so the two resume each other's work:
 
 * a resolved recipe gets a hidden work dataset ``<out>/.aclkit-work/<name>-<hash>/``
   (its ``recipe.yaml``; the hash of the resolved recipe keeps tweaked knobs
   apart, so iterating on knobs never clashes with a dataset in ``<out>``);
 * a scene is built in ``scenes/.<scene_id>.partial`` there, with the
-  ``.stage-<stage>.done`` markers of ``aclkit.build``;
-* Export runs every remaining stage, writes the manifest (``aclkit.build.scene_manifest_record``,
+  ``.stage-<stage>.done`` markers of ``orchestrate.build``;
+* Export runs every remaining stage, writes the manifest (``aclkit.stages.scene_manifest_record``,
   as ``make dataset`` does) and only then renames the folder to
   ``<out>/scenes/<scene_id>``, beside the ``recipe.yaml`` and ``splits.yaml``
   that ``make dataset`` writes. A cancelled or failed job therefore never
@@ -46,19 +46,19 @@ TERMINATE_GRACE_S = 10.0  # after SIGTERM (the worker cleans up between frames),
 
 def scene_stages() -> list[str]:
     """The stages ``make dataset`` runs by default, in order."""
-    from aclkit.build import SCENE_STAGES
+    from aclkit.stages import SCENE_STAGES
 
     return list(SCENE_STAGES)
 
 
 def marker(work: Path, stage: str) -> Path:
-    """``aclkit.build``'s marker of a finished stage in a partial folder (same name, so each resumes the other)."""
+    """``orchestrate.build``'s marker of a finished stage in a partial folder (same name, so each resumes the other)."""
     return work / f".stage-{stage}.done"
 
 
 def parse_stages(text: str) -> list[str]:
     """The panel's Stages field, as ``aclkit dataset --stages`` takes it: empty means all (make dataset's default)."""
-    from aclkit.build import StageListError, check_stages
+    from aclkit.stages import StageListError, check_stages
 
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
@@ -114,7 +114,7 @@ class Workspace:
 
     def prepare(self) -> None:
         """Write the work dataset's recipe.yaml and splits.yaml (what the stages read)."""
-        from aclkit.build import write_dataset_skeleton
+        from orchestrate.build import write_dataset_skeleton
 
         writable_folder(self.out)
         write_dataset_skeleton(self.recipe, self.work_root)
@@ -143,7 +143,7 @@ class Workspace:
     def done(self) -> list[str]:
         """Stages already finished for this scene (in the exported folder, else in the work folder)."""
         if self.exported_complete():
-            from aclkit.build import current_stages  # outdated stage versions count as not done
+            from aclkit.stages import current_stages  # outdated stage versions count as not done
 
             return current_stages(self.exported)
         return [s for s in scene_stages() if marker(self.work, s).exists()]
@@ -161,13 +161,13 @@ class Workspace:
     def reopen_exported(self, wanted: list[str]) -> bool:
         """Move a complete exported scene back to the work folder when ``wanted`` adds stages to it.
 
-        What ``aclkit.build.build_scene`` does to upgrade a complete scene: the
+        What ``orchestrate.build.build_scene`` does to upgrade a complete scene: the
         manifest goes, the folder returns to its partial name with its stages
         marked finished, and the next export writes a new manifest.
         """
         if not self.exported_complete():
             return False
-        from aclkit.build import current_stages
+        from aclkit.stages import current_stages
 
         done = current_stages(self.exported)
         if set(wanted) <= set(done):
@@ -323,7 +323,7 @@ class StageJob:
             self.ws.check_export_target()
         self.ws.reopen_exported(self.wanted)
         if self.ws.work.exists() and not marker(self.ws.work, "scene").exists():
-            shutil.rmtree(self.ws.work)  # an unfinished scene stage: start clean, as aclkit.build does
+            shutil.rmtree(self.ws.work)  # an unfinished scene stage: start clean, as orchestrate.build does
         clean_temporaries(self.ws.work)
         self.todo = self.ws.todo(self.wanted)
         self.total = max(len(self.todo) + (1 if self.export else 0), 1)
@@ -408,14 +408,14 @@ class StageJob:
     def _fail(self, stage: str, problem: str) -> None:
         clean_temporaries(self.ws.work)
         if stage == scene_stages()[0] and self.ws.work.exists():
-            shutil.rmtree(self.ws.work)  # as aclkit.build: a failed first stage leaves nothing
+            shutil.rmtree(self.ws.work)  # as orchestrate.build: a failed first stage leaves nothing
         self.progress.state = "failed"
         self.progress.problem = f"{stage}: {problem}"
         self.progress.text = f"failed in {stage}"
 
 
 def export_scene(ws: Workspace, wanted: list[str]) -> str:
-    """Finish the work folder as ``aclkit.build.build_scene`` does and move it to ``<out>/scenes/<id>``.
+    """Finish the work folder as ``orchestrate.build.build_scene`` does and move it to ``<out>/scenes/<id>``.
 
     The manifest records ``wanted`` and any stage the work folder had already
     finished (``build_scene`` records those too). Writes ``<out>/recipe.yaml``
@@ -423,7 +423,8 @@ def export_scene(ws: Workspace, wanted: list[str]) -> str:
     already in ``<out>`` is an error), and the dataset manifest when every
     scene of the recipe is complete, as ``build_dataset`` does.
     """
-    from aclkit.build import scene_manifest_record, write_dataset_skeleton
+    from orchestrate.build import write_dataset_skeleton
+    from aclkit.stages import scene_manifest_record
     from aclkit.recipe import scene_specs
 
     specs = write_dataset_skeleton(ws.recipe, ws.out)

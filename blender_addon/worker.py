@@ -10,11 +10,11 @@ extension's wheels).
 
 What each stage runs is what ``make dataset`` runs for it:
 
-* ``scene`` and ``render`` are subprocesses in ``aclkit.build``
+* ``scene`` and ``render`` are subprocesses in ``orchestrate.build``
   (``python -m pipeline.build_scene ...``, ``python -m pipeline.render_basis ...``);
   here they run in this process, which is already a fresh Blender, with the
   same arguments and the same success checks;
-* every other stage is ``aclkit.build``'s own stage function.
+* every other stage is ``orchestrate.build``'s own stage function.
 
 Events go to stdout as ``@@aclkit {json}`` lines: ``log``, ``progress``
 (``done``/``total``) and one final ``result`` (``ok``, ``problem``). SIGTERM
@@ -75,10 +75,10 @@ def _raise_if_interrupted() -> None:
 
 
 def stage_function(stage: str):
-    """``aclkit.build``'s function for ``stage`` (a callable or a ``"module:function"`` path)."""
+    """``orchestrate.build``'s function for ``stage`` (a callable or a ``"module:function"`` path)."""
     import importlib
 
-    from aclkit.build import SCENE_STAGES
+    from aclkit.stages import SCENE_STAGES
 
     fn = SCENE_STAGES[stage]
     if isinstance(fn, str):
@@ -88,7 +88,7 @@ def stage_function(stage: str):
 
 
 def run_scene(spec, recipe_file: str, work: str, log: _EventLog) -> str | None:
-    """``aclkit.build.stage_scene`` with the builder in this process: its own manifest decides success."""
+    """``pipeline.stages.stage_scene`` with the builder in this process: its own manifest decides success."""
     from pathlib import Path
 
     from aclkit.scene_format import verify_manifest
@@ -104,7 +104,7 @@ def run_scene(spec, recipe_file: str, work: str, log: _EventLog) -> str | None:
 
 
 def run_render(spec, recipe_file: str, work: str) -> str | None:
-    """``aclkit.build.stage_render`` with the renderer in this process; every planned keyframe must exist."""
+    """``pipeline.stages.stage_render`` with the renderer in this process; every planned keyframe must exist."""
     from aclkit import fileio
     from aclkit.scene_format import SceneLayout, list_frames
     from pipeline.render_basis import render_stream

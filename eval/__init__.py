@@ -7,7 +7,7 @@ Modules:
 * ``baselines``: No-movement, Turn-around, Camera-descent (t+1, t+2), Scene-descent and Random as policies over
   ``ActiveLocalization-v0``; ``planner``: the geodesic planner of Scene-descent;
 * ``markov``: Markov localisation and active Markov localisation on a discrete (x, y, yaw) belief;
-* ``learned``: an exported PPO policy (``policy.train.load_policy``) as a method; ``methods``: every method by name;
+* ``learned``: an exported PPO policy (``policy.agent.train.load_policy``) as a method; ``methods``: every method by name;
 * ``protocol``: seeded, parallel, resumable runs over the stored test starts;
 * ``variants``: the sparse-basis-stream variants of scenes; ``report``: HTML, Markdown, JSON and CSV;
 * ``cli``: ``make eval`` / ``aclkit eval``; ``oracle_scene``: a rule-made scene for the harness's own tests.

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from aclkit.conventions import PlanarPose, planar_from_world_from_cam, wrap_yaw
-from policy.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, path_is_free
+from policy.agent.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, path_is_free
 
 ACTIONS = (FORWARD, TURN_LEFT, TURN_RIGHT)
 
@@ -113,7 +113,7 @@ def planned_pose(pose: PlanarPose, action: int, motion: MotionConfig, tmap) -> P
 
 def current_scene(env, info: dict):
     """The ``SceneData`` of the episode's scene (shared, cached by the environment module)."""
-    from policy.env import scene_data
+    from policy.agent.env import scene_data
 
     ids = [Path(d).name for d in env.scene_dirs]
     c = env.config
@@ -133,7 +133,7 @@ class LookAhead:
 
     def score_at(self, pose: PlanarPose) -> float:
         from aclkit.conventions import world_from_cam_planar
-        from policy.env import perceive_cached, perceive_live
+        from policy.agent.env import perceive_cached, perceive_live
 
         self.queries += 1
         c = self.env.config

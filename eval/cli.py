@@ -125,7 +125,7 @@ def built_unlike_default(scenes: list[tuple[str, Path]]) -> list[str]:
     Such a scene was built by an older toolkit or with an explicit ``--stages``: without "shade", say,
     its lattice frames show the unlit albedo, and its numbers are not comparable with a default build's.
     """
-    from aclkit.build import lacking_default_stages
+    from aclkit.stages import lacking_default_stages
 
     notes = []
     for sid, d in scenes:
@@ -160,7 +160,7 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--max-steps", type=int, default=100, help="step limit (default 100, the paper's)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--stop-rule", default=None,
-                   help="the environment's stop rule, policy.env.STOP_RULES (default: EnvConfig's, 'ambiguity'; "
+                   help="the environment's stop rule, policy.agent.env.STOP_RULES (default: EnvConfig's, 'ambiguity'; "
                         "'ambiguity-motion' also asks the next frame to agree with the action; 'paper': U_cu alone)")
     s.add_argument("--sparse", default="", help=f"methods also run on the sparse-stream variants ('default': "
                                                 f"{DEFAULT_SPARSE}; default: none)")

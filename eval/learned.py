@@ -1,4 +1,4 @@
-"""The learned PPO policy (``policy.train.load_policy``) as an evaluated method.
+"""The learned PPO policy (``policy.agent.train.load_policy``) as an evaluated method.
 
 The policy acts on the environment's observation alone and never stops by
 itself: the episode ends on the camera-uncertainty stop rule or the step limit,
@@ -20,7 +20,7 @@ def load_cached(path: str):
     """One loaded policy per process and file (loading builds the network)."""
     import torch
 
-    from policy.train import load_policy
+    from policy.agent.train import load_policy
 
     torch.set_num_threads(1)  # evaluation workers are processes; one thread each keeps them from fighting
     return load_policy(path)

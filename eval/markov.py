@@ -44,7 +44,7 @@ import numpy as np
 from aclkit.conventions import Intrinsics, PlanarPose, world_from_cam_planar
 from aclkit.scene_format import SceneLayout, TraversableMap
 from eval.baselines import ACTIONS, Policy, current_scene, pick, true_pose
-from policy.motion import FORWARD, TURN_LEFT, MotionConfig
+from policy.agent.motion import FORWARD, TURN_LEFT, MotionConfig
 
 
 @dataclass(frozen=True)
@@ -139,8 +139,8 @@ def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, mo
     import open3d as o3d
     from scipy.sparse import coo_matrix, identity
 
-    from policy.env import hit_intrinsics
-    from policy.scene_model import MESH_NAME, read_mesh
+    from policy.agent.env import hit_intrinsics
+    from policy.scene.model import MESH_NAME, read_mesh
 
     positions = state_cells(tmap, config.cell_m)
     n_c, n_k = len(positions), config.yaw_bins
@@ -181,7 +181,7 @@ def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, mo
         return coo_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(s, s)).tocsr()
 
     # Forward: bilinear over the cells around the target (cells indexed on the cell_m grid), vectorised
-    # over states. Blocked: the straight segment leaves the free map (policy.motion.path_is_free's test).
+    # over states. Blocked: the straight segment leaves the free map (policy.agent.motion.path_is_free's test).
     ox, oy = tmap.origin
     cell_ij = np.floor((positions - [ox, oy]) / config.cell_m).astype(np.int64)
     lookup = {(int(i), int(j)): n for n, (i, j) in enumerate(cell_ij)}
@@ -271,7 +271,7 @@ class MarkovLocalisation(Policy):
 
     # The depth sensor: a small frame rendered at the true pose, its centre row.
     def _scan(self, info) -> np.ndarray:
-        from policy.env import fast_renderer
+        from policy.agent.env import fast_renderer
 
         sp = self.space
         frame = fast_renderer(str(self._scene.root), sp.scan_intr).render(world_from_cam_planar(true_pose(info)))

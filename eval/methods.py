@@ -107,7 +107,7 @@ def learned_parts(path: str | Path) -> dict[str, bool]:
 
 
 def config_parts(cfg: dict) -> dict[str, bool]:
-    """``learned_parts`` of a training configuration (as ``policy.train.config_to_dict`` writes it)."""
+    """``learned_parts`` of a training configuration (as ``policy.agent.train.config_to_dict`` writes it)."""
     env = cfg.get("env") or {}
     obs = env.get("observation") or {}
     return {"R_e": float(env.get("exploration_reward", 0.1)) > 0, "M_cd": bool(obs.get("use_camera_map", True)),

@@ -86,7 +86,7 @@ def episode_seed(seed: int, scene_id: str, start_index: int) -> int:
 
 def env_config(config: EvalConfig, method: str):
     """The ``EnvConfig`` a method runs with: the protocol's settings, the method's observation settings."""
-    from policy.env import EnvConfig, with_overrides
+    from policy.agent.env import EnvConfig, with_overrides
 
     env = EnvConfig(mode=config.mode, max_steps=config.max_steps, start="test", relocaliser_threads=1,
                     success_cm=config.thresholds.fine_cm, success_deg=config.thresholds.fine_deg)
@@ -174,7 +174,7 @@ def _init_worker() -> None:
 
 
 def _env_for(scene_dir: str, env_cfg) -> Any:
-    from policy.env import ActiveLocalizationEnv
+    from policy.agent.env import ActiveLocalizationEnv
 
     key = (scene_dir, env_cfg)
     if key not in _ENVS:

@@ -424,7 +424,7 @@ def frames_figure(res: Results, scene: str, scene_dir: Path, method: str) -> byt
     """Start, middle and end frames of an example episode of ``method`` (rendered at the true poses)."""
     from aclkit.conventions import PlanarPose, world_from_cam_planar
     from aclkit.scene_format import SceneLayout, read_intrinsics
-    from policy.renderer import scene_renderer
+    from policy.scene.renderer import scene_renderer
 
     eps = sorted((e for e in res.episodes.get(("dense", method), []) if e.scene == scene),
                  key=lambda e: (not e.success, -e.n_steps, e.start_index))

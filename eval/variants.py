@@ -96,21 +96,21 @@ def sparse_variant(scene_dir: Path | str, root: Path | str, uncertainty_params=N
         fileio.write_json(state_path, state)
 
     def model() -> None:
-        from policy.scene_model import build_scene_model_from_folder
+        from policy.scene.model import build_scene_model_from_folder
 
         info = build_scene_model_from_folder(out.stream(sparse), out.scene_model)
         if info["triangles"] <= 0:
             raise RuntimeError(f"{out.root}: the sparse scene model has no triangles")
 
     def relocaliser() -> None:
-        from policy.relocalise_tool import stage_relocaliser
+        from policy.relocaliser.tool import stage_relocaliser
 
         problem = stage_relocaliser(SimpleNamespace(seed=seed), Path(), out.root)
         if problem:
             raise RuntimeError(f"{out.root}: {problem}")
 
     def uncertainty() -> None:
-        from policy.uncertainty_maps import build_uncertainty
+        from policy.scene_uncertainty.stage import build_uncertainty
 
         build_uncertainty(out.root, uncertainty_params or _recipe_params(scene) or UncertaintyParams(), seed=seed,
                           workers=workers)

@@ -36,7 +36,7 @@ def plan_basis_scan(scene_dir: Path | str, recipe: Recipe, seed: int, overwrite:
     layout = SceneLayout(Path(scene_dir))
     if layout.scan_plan.is_file() and not overwrite:
         return fileio.read_json(layout.scan_plan)
-    from policy.renderer import MitsubaRenderer
+    from policy.scene.renderer import MitsubaRenderer
 
     params: ScanParams = recipe.scan
     rng = np.random.default_rng(derive_seed(seed, SCAN_SEED_STREAM))

@@ -1,6 +1,6 @@
 """Build one procedural scene folder: ``python -m pipeline.build_scene --recipe R --scene-id ID --split S --seed N --out DIR``.
 
-Runs in its own process (``aclkit.build`` starts one per scene). Steps:
+Runs in its own process (``orchestrate.build`` starts one per scene). Steps:
 
 1. the scene's target floor area: its stratum of the split's area
    distribution when the scene belongs to the recipe, else a draw from its seed;

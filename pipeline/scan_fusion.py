@@ -1,7 +1,7 @@
 """Fuse posed 7-Scenes-style RGB-D frames into a vertex-coloured mesh (no bpy).
 
 Used to make a "bring your own scan" mesh from real captures; the fusion
-itself is the scene model's (``policy.scene_model.fuse``, Open3D TSDF).
+itself is the scene model's (``policy.scene.model.fuse``, Open3D TSDF).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from aclkit.exchange import list_7scenes_frames, read_7scenes_frame, read_7scenes_intrinsics
-from policy.scene_model import FusionConfig, fuse
+from policy.scene.model import FusionConfig, fuse
 
 
 def fuse_7scenes(folder: Path | str, names: list[str] | None = None, voxel_m: float = 0.02,

@@ -299,7 +299,7 @@ def scenario_pipeline(args: dict) -> dict:
         # Each make-dataset stage's module, imported in a worker-like process: this one has the workers' sys.path.
         import subprocess
 
-        code = ("import importlib, json, sys; from aclkit.build import SCENE_STAGES; out = {}\n"
+        code = ("import importlib, json, sys; from aclkit.stages import SCENE_STAGES; out = {}\n"
                 "for k, f in SCENE_STAGES.items():\n"
                 "    m = f.partition(':')[0] if isinstance(f, str) else f.__module__\n"
                 "    try:\n        importlib.import_module(m); out[k] = 'ok'\n"

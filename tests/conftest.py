@@ -30,7 +30,7 @@ def synthetic_room_source(tmp_path_factory) -> Path:
     written once per test run and shared by the xdist workers: the first to
     need it writes it under a lock, in a temporary folder renamed when whole.
     """
-    from policy.synthetic_scene import write_synthetic_scene
+    from policy.fixtures.synthetic_scene import write_synthetic_scene
 
     base = tmp_path_factory.getbasetemp()
     shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the run's folder, not the worker's

@@ -23,7 +23,7 @@ import pytest
 import yaml
 
 from aclkit import fileio
-from aclkit.build import verify_dataset
+from orchestrate.build import verify_dataset
 from aclkit.recipe import load_recipe, scene_specs
 from aclkit.scene_format import SceneLayout, list_frames, read_metadata, read_traversable_map
 
@@ -97,7 +97,7 @@ def recipe_file(tmp) -> Path:
 def reference(tmp, recipe_file) -> Path:
     """``aclkit dataset`` (what ``make dataset`` runs) on the recipe: the command-line pipeline's dataset folder."""
     out = tmp / "reference"
-    proc = subprocess.run([sys.executable, "-c", "import sys; from aclkit.cli import main; sys.exit(main())",
+    proc = subprocess.run([sys.executable, "-c", "import sys; from orchestrate.cli import main; sys.exit(main())",
                            "dataset", "--recipe", str(recipe_file), "--out", str(out), "--stages", STAGES],
                           capture_output=True, text=True, timeout=900, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -467,8 +467,8 @@ def test_addon_zip_installs_offline_and_runs_every_stage_on_its_own_wheels(addon
     assert m["id"] == "aclkit" and m["platforms"] and m["wheels"]
     assert all(w.removeprefix("./") in names for w in m["wheels"]), "every listed wheel is in the zip"
     assert not any("numpy-" in w for w in m["wheels"]), "Blender's own numpy is not replaced"
-    for f in ("__init__.py", "worker.py", "vendor/aclkit/build.py", "vendor/pipeline/build_scene.py",
-              "vendor/policy/renderer.py", "vendor/datasets/recipes/mini.yaml"):
+    for f in ("__init__.py", "worker.py", "vendor/orchestrate/build.py", "vendor/pipeline/build_scene.py",
+              "vendor/policy/scene/renderer.py", "vendor/datasets/recipes/mini.yaml"):
         assert f in names, f
     python, site = _blender_like_python(tmp)
     user = tmp / "blender-user"

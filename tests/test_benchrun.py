@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from aclkit import benchrun
+from orchestrate import benchrun
 
 
 def test_runs_benchmarks_by_file_and_writes_results(tmp_path, capsys):

@@ -9,7 +9,10 @@ import textwrap
 import pytest
 import yaml
 
-from aclkit import build, cli, fileio
+from aclkit import stages
+from aclkit import fileio
+from orchestrate import build, cli
+from pipeline import stages as pipeline_stages
 from aclkit.scene_format import is_complete, read_build_failure
 
 FAKE_BUILDER = textwrap.dedent('''
@@ -37,7 +40,7 @@ def fake_builder(tmp_path, monkeypatch):
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()
     (mod_dir / "fake_builder.py").write_text(FAKE_BUILDER)
-    monkeypatch.setattr(build, "SCENE_BUILDER", "fake_builder")
+    monkeypatch.setattr(pipeline_stages, "SCENE_BUILDER", "fake_builder")
     monkeypatch.setenv("PYTHONPATH", f"{mod_dir}")
     monkeypatch.setenv("FAKE_BUILDER_LOG", str(tmp_path / "calls.log"))
     sys.path.insert(0, str(mod_dir))  # for require_stage's find_spec in this process
@@ -52,7 +55,7 @@ def recipe_file(tmp_path, train=2, test=1):
 
 
 def test_missing_generator_fails_clearly_after_writing_the_scene_list(tmp_path, monkeypatch, caplog):
-    monkeypatch.setattr(build, "SCENE_BUILDER", "pipeline.no_such_stage")
+    monkeypatch.setattr(pipeline_stages, "SCENE_BUILDER", "pipeline.no_such_stage")
     out = tmp_path / "data"
     code = cli.main(["dataset", "--recipe", "mini", "--out", str(out)])
     assert code == 3
@@ -105,7 +108,7 @@ def test_a_failed_later_stage_resumes_without_redoing_earlier_ones(tmp_path, fak
         (work / "scan.txt").write_text("planned")
         return "no luck" if len(calls) == 1 else None
 
-    monkeypatch.setitem(build.SCENE_STAGES, "scan", flaky_scan)
+    monkeypatch.setitem(stages.SCENE_STAGES, "scan", flaky_scan)
     out = tmp_path / "data"
     first = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
     assert [(r.status, r.detail) for r in first] == [("failed", "scan: no luck")]
@@ -126,7 +129,7 @@ def test_a_complete_scene_is_upgraded_with_a_new_stage_not_rebuilt(tmp_path, fak
     def scan(spec, recipe_file, work):
         (work / "scan.txt").write_text("planned")
 
-    monkeypatch.setitem(build.SCENE_STAGES, "scan", scan)
+    monkeypatch.setitem(stages.SCENE_STAGES, "scan", scan)
     out = tmp_path / "data"
     build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
     scene = out / "scenes" / "tiny-train-00"
@@ -149,17 +152,17 @@ def test_a_stage_built_by_an_older_version_runs_again_with_the_later_ones(tmp_pa
     def stage(name):
         def fn(spec, recipe_file, work):
             runs.append(name)
-            (work / f"{name}.txt").write_text(f"{name} v{build.STAGE_VERSIONS[name]}")
+            (work / f"{name}.txt").write_text(f"{name} v{stages.STAGE_VERSIONS[name]}")
         return fn
 
     for name in ("scan", "render"):
-        monkeypatch.setitem(build.SCENE_STAGES, name, stage(name))
+        monkeypatch.setitem(stages.SCENE_STAGES, name, stage(name))
     out = tmp_path / "data"
     build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan", "render"))
     scene = out / "scenes" / "tiny-train-00"
     assert runs == ["scan", "render"]
     assert fileio.read_json(scene / "manifest.json")["stage_versions"] == {"scene": 1, "scan": 1, "render": 1}
-    monkeypatch.setitem(build.STAGE_VERSIONS, "scan", 2)
+    monkeypatch.setitem(stages.STAGE_VERSIONS, "scan", 2)
     # Asked only for the scene stage, the scene still gets its outdated scan (and the render after it) redone.
     again = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
     assert [r.status for r in again] == ["upgraded"]
@@ -193,10 +196,10 @@ COMMANDS = ["dataset", "recipes", "scenes", "verify", "import-7scenes", "export"
 
 def test_every_command_has_help():
     for command in COMMANDS:
-        proc = subprocess.run([sys.executable, "-m", "aclkit.cli", command, "--help"], capture_output=True, text=True)
+        proc = subprocess.run([sys.executable, "-m", "orchestrate.cli", command, "--help"], capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         assert "usage: aclkit " + command in proc.stdout
-    top = subprocess.run([sys.executable, "-m", "aclkit.cli", "--help"], capture_output=True, text=True).stdout
+    top = subprocess.run([sys.executable, "-m", "orchestrate.cli", "--help"], capture_output=True, text=True).stdout
     assert all(c in top for c in COMMANDS)
 
 
@@ -231,16 +234,16 @@ def test_building_one_split(tmp_path, fake_builder):
 
 def test_a_stage_list_without_what_a_stage_reads_is_refused_before_anything_is_written(tmp_path, caplog):
     # Without "shade" the uncertainty stage's frames would be the unlit albedo: a scene unlike a default build.
-    stages = ("scene", "scan", "render", "model", "relocaliser", "uncertainty")
-    with pytest.raises(build.StageListError, match="'uncertainty' reads the outputs of 'shade'"):
-        build.build_dataset("mini", tmp_path / "data", stages=stages)
+    asked = ("scene", "scan", "render", "model", "relocaliser", "uncertainty")
+    with pytest.raises(stages.StageListError, match="'uncertainty' reads the outputs of 'shade'"):
+        build.build_dataset("mini", tmp_path / "data", stages=asked)
     assert cli.main(["dataset", "--recipe", "mini", "--out", str(tmp_path / "data"),
-                     "--stages", ",".join(stages)]) == 2
+                     "--stages", ",".join(asked)]) == 2
     assert "reads the outputs of 'shade'" in caplog.text
     assert not (tmp_path / "data").exists()
-    assert build.check_stages(("scene", "render", "scan")) == ["scene", "scan", "render"]
-    assert build.stages_reading(["render"]) == {"shade", "model", "qa", "relocaliser", "uncertainty"}
-    assert build.stages_reading(["uncertainty"]) == set()
+    assert stages.check_stages(("scene", "render", "scan")) == ["scene", "scan", "render"]
+    assert stages.stages_reading(["render"]) == {"shade", "model", "qa", "relocaliser", "uncertainty"}
+    assert stages.stages_reading(["uncertainty"]) == set()
 
 
 def test_a_stage_added_to_a_scene_reruns_the_stages_it_has_that_read_it(tmp_path, fake_builder, monkeypatch):
@@ -254,15 +257,15 @@ def test_a_stage_added_to_a_scene_reruns_the_stages_it_has_that_read_it(tmp_path
 
     later = ("scan", "render", "shade", "model", "relocaliser", "uncertainty")
     for name in later:
-        monkeypatch.setitem(build.SCENE_STAGES, name, stage(name))
+        monkeypatch.setitem(stages.SCENE_STAGES, name, stage(name))
     # A scene built by a toolkit whose uncertainty stage did not read the shade stage's lit mesh.
-    monkeypatch.setitem(build.STAGE_NEEDS, "uncertainty", ("model", "relocaliser"))
+    monkeypatch.setitem(stages.STAGE_NEEDS, "uncertainty", ("model", "relocaliser"))
     out, recipe = tmp_path / "data", recipe_file(tmp_path, train=1, test=0)
     build.build_dataset(recipe, out, stages=("scene", "scan", "render", "model", "relocaliser", "uncertainty"))
     scene = out / "scenes" / "tiny-train-00"
     assert fileio.read_json(scene / "manifest.json")["stages"] == ["scene", "scan", "render", "model",
                                                                    "relocaliser", "uncertainty"]
-    monkeypatch.setitem(build.STAGE_NEEDS, "uncertainty", ("shade", "model", "relocaliser"))
+    monkeypatch.setitem(stages.STAGE_NEEDS, "uncertainty", ("shade", "model", "relocaliser"))
     runs.clear()
     again = build.build_dataset(recipe, out, stages=("scene",) + later)
     assert [r.status for r in again] == ["upgraded"]

@@ -11,13 +11,13 @@ import pytest
 
 from aclkit.conventions import Intrinsics, PlanarPose, invert_pose, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
-from policy.camera_uncertainty import (CHECKED_ICP, DEFAULT_ICP, ICP_FAILED, PAPER_ICP, CameraUncertainty,
-                                       CameraUncertaintyEstimator, ICPConfig, colored_cloud, model_renderer,
-                                       pixel_stride, register, relative_pose_uncertainty, strided_intrinsics,
-                                       subsample)
-from policy.renderer import scene_renderer
-from policy.stop_rule_analysis import perturb, random_rotation
-from policy.synthetic_scene import SyntheticRoom
+from policy.camera_uncertainty.clouds import colored_cloud, strided_intrinsics, subsample
+from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator, model_renderer
+from policy.camera_uncertainty.icp import (CHECKED_ICP, DEFAULT_ICP, PAPER_ICP, ICPConfig, pixel_stride, register, relative_pose_uncertainty)
+from policy.camera_uncertainty.uncertainty import ICP_FAILED, CameraUncertainty
+from policy.scene.renderer import scene_renderer
+from policy.camera_uncertainty.analysis import perturb, random_rotation
+from policy.fixtures.synthetic_scene import SyntheticRoom
 
 # A view of the textured corner (x = 0, y = 3) of the synthetic room: two walls, floor and ceiling,
 # so every direction of motion is constrained by geometry and texture.
@@ -240,7 +240,7 @@ def test_perturbation_has_the_drawn_magnitude():
 
 
 def test_stop_rule_analysis_command_writes_and_resumes(synthetic_scene, tmp_path, capsys):
-    from policy.stop_rule_analysis import main
+    from policy.camera_uncertainty.analysis import main
 
     dataset, out = synthetic_scene.parent.parent, tmp_path / "analysis"
     args = ["--data", str(dataset), "--samples", "6", "--chunk", "4", "--paper-every", "3", "--out", str(out)]
@@ -271,8 +271,7 @@ def test_stop_rule_analysis_command_writes_and_resumes(synthetic_scene, tmp_path
 
 # ------------------------------------------------------------------ the stop rules beyond the paper's
 
-from policy.camera_uncertainty import (AMBIGUITY_RULE, PAPER_RULE, REFINE_ICP, STOP_RULES,  # noqa: E402
-                                       RivalEvidence, StopEvidence, StopRule, StopRuleChecker)
+from policy.camera_uncertainty.stop_rules import (AMBIGUITY_RULE, PAPER_RULE, REFINE_ICP, STOP_RULES, RivalEvidence, StopEvidence, StopRule, StopRuleChecker)
 
 TWIN_OFFSET_M = 10.0  # the twin room of the ambiguous model, along x
 
@@ -289,7 +288,7 @@ def twin_model(synthetic_scene, tmp_path_factory):
     import open3d as o3d
 
     from aclkit.scene_format import SceneLayout
-    from policy.scene_model import MESH_NAME
+    from policy.scene.model import MESH_NAME
 
     mesh = o3d.io.read_triangle_mesh(str(SceneLayout(synthetic_scene).scene_model / MESH_NAME))
     twin = o3d.geometry.TriangleMesh(mesh)
@@ -331,7 +330,7 @@ def test_ambiguity_rule_refuses_the_wrong_twin_and_fires_on_the_right_pose(twin_
 
 
 def _evidence(cm=1.0, deg=1.0, overlap=0.95, source=0.95, refined=(1.0, 1.0), rivals=()):
-    from policy.camera_uncertainty import CameraUncertainty
+    from policy.camera_uncertainty.uncertainty import CameraUncertainty
 
     return StopEvidence(CameraUncertainty(deg, cm, True), overlap, source,
                         None if refined is None else CameraUncertainty(refined[1], refined[0], True),

@@ -13,7 +13,7 @@ from aclkit.depth_consistency import check_stream, consecutive_overlap, own_agre
 from aclkit.fileio import write_pose
 from aclkit.recipe import QAParams
 from aclkit.scene_format import frame_paths, read_stream
-from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+from policy.fixtures.synthetic_scene import SyntheticRoom, write_synthetic_scene
 
 # A plain room: no texture at all, so SfM cannot check it and the depth check must.
 ROOM = SyntheticRoom(textured="none", scan_spacing_m=1.5, scan_headings=6)

@@ -1,6 +1,6 @@
 """ActiveLocalization-v0: the API checker, rewards and termination, collisions, noise, determinism, history.
 
-Cached-mode tests run on the toy scene (``policy.toy_scene``: the relocaliser's
+Cached-mode tests run on the toy scene (``policy.fixtures.toy_scene``: the relocaliser's
 answers are hand-written, so every expected number is known). The live-mode
 tests run on the synthetic box room with its real adapted relocaliser and the
 coloured-ICP camera uncertainty.
@@ -21,10 +21,10 @@ from aclkit import uncertainty_format as uf
 from aclkit.conventions import PlanarPose
 from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout, TraversableMap
-from policy.env import ActiveLocalizationEnv, EnvConfig
-from policy.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, execute, intended_pose, path_is_free
-from policy.observations import CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, decode_map
-from policy.toy_scene import ToyScene, write_toy_scene
+from policy.agent.env import ActiveLocalizationEnv, EnvConfig
+from policy.agent.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, execute, intended_pose, path_is_free
+from policy.agent.observations import CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, decode_map
+from policy.fixtures.toy_scene import ToyScene, write_toy_scene
 
 NO_NOISE = dict(sigma_position_m=0.0, sigma_yaw_deg=0.0)
 HEADING = 2 * math.pi / 12  # the toy lattice's heading spacing, one 30-degree turn
@@ -38,7 +38,7 @@ def toy(tmp_path_factory):
 @pytest.fixture(scope="module")
 def live_scene(tmp_path_factory):
     """The synthetic box room with hand-made U_cd / U_wd files (the live mode needs no lattice)."""
-    from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
+    from policy.fixtures.synthetic_scene import SyntheticRoom, write_synthetic_scene
 
     # A sparse basis stream (48 frames) keeps the fixture fast; these tests check the live mode's plumbing
     # and determinism, not how well it localises. (At 160 x 120 a FAST_QUERY frame has too few keypoints
@@ -420,15 +420,15 @@ def test_stop_rule_choice_in_cached_mode(toy, tmp_path):
 
 
 def test_stop_rule_names_match_the_rules():
-    from policy import camera_uncertainty as cu
-    from policy.env import FRAME_RULES, STOP_RULES
+    from policy.camera_uncertainty import stop_rules as cu
+    from policy.agent.env import FRAME_RULES, STOP_RULES
 
     assert set(FRAME_RULES) == set(STOP_RULES) and set(FRAME_RULES.values()) == set(cu.STOP_RULES)
     assert all(FRAME_RULES[name] == name for name in cu.STOP_RULES)  # a per-frame rule is its own frame rule
 
 
 def test_executed_motion_stays_within_its_bounds():
-    from policy.motion import motion_bounds, relative_motion
+    from policy.agent.motion import motion_bounds, relative_motion
 
     rng = np.random.default_rng(1)
     for cfg in (MotionConfig(), MotionConfig(clip_sigmas=0.0)):
@@ -447,7 +447,7 @@ def test_executed_motion_stays_within_its_bounds():
 
 
 def test_ambiguity_motion_rule_stops_on_two_frames_the_action_explains(toy, tmp_path):
-    from policy.env import motion_confirms
+    from policy.agent.env import motion_confirms
 
     env = make(toy, stop_rule="ambiguity-motion", **NO_NOISE)
     _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})  # heading 0 localises exactly
@@ -497,9 +497,9 @@ def test_ambiguity_rule_in_live_mode(live_scene):
 
 
 def test_cached_versus_live_agreement_compares_per_frame_verdicts(toy):
-    """policy.compare's per-step agreement replays single frames: under a two-frame rule it must compare the
+    """policy.agent.compare's per-step agreement replays single frames: under a two-frame rule it must compare the
     per-frame verdicts, or every confident start frame would count as a disagreement."""
-    from policy.compare import RandomAgent, run_agents, step_agreement
+    from policy.agent.compare import RandomAgent, run_agents, step_agreement
 
     cfg = EnvConfig(stop_rule="ambiguity-motion", max_steps=15)
     eps = run_agents([str(toy.root)], [RandomAgent()], cfg, per_scene=6, keep_trace=True, progress=False)["random"]

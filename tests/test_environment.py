@@ -25,8 +25,8 @@ BLOCK_BPY = (
 )
 
 
-@pytest.mark.parametrize("package", ["aclkit", "aclkit.cli", "aclkit.build", "aclkit.exchange", "policy", "eval",
-                                     "aclkit.benchrun"])
+@pytest.mark.parametrize("package", ["aclkit", "orchestrate.cli", "orchestrate.build", "aclkit.exchange", "policy", "eval",
+                                     "orchestrate.benchrun"])
 def test_training_side_imports_without_bpy(package):
     code = BLOCK_BPY + f"import {package}\n"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)

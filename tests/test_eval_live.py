@@ -1,8 +1,8 @@
 """Live perception (render + relocalise + ICP every step and every look-ahead) through the evaluation harness.
 
 The scene is the real synthetic scene folder (basis stream, fused scene model,
-adapted relocaliser: ``policy.synthetic_scene``) with oracle uncertainty files
-(``eval.oracle_scene``) so no uncertainty stage has to run: live mode reads only
+adapted relocaliser: ``policy.fixtures.synthetic_scene``) with oracle uncertainty files
+(``policy.fixtures.oracle_scene``) so no uncertainty stage has to run: live mode reads only
 the U_cd map (Scene-descent) and the test starts from them.
 """
 
@@ -18,14 +18,14 @@ from aclkit import uncertainty_format as uf
 from aclkit.scene_format import read_traversable_map
 from eval import protocol as P
 from eval.episodes import read_results
-from eval.oracle_scene import oracle_lattice
+from policy.fixtures.oracle_scene import oracle_lattice
 
 
 @pytest.fixture(scope="module")
 def live_scene(tmp_path_factory):
-    from policy.synthetic_scene import SyntheticRoom, write_synthetic_scene
-    from policy.test_starts import select_test_starts
-    from policy.uncertainty_maps import fill_camera_driven
+    from policy.fixtures.synthetic_scene import SyntheticRoom, write_synthetic_scene
+    from policy.scene_uncertainty.test_starts import select_test_starts
+    from policy.scene_uncertainty.stage import fill_camera_driven
 
     root = tmp_path_factory.mktemp("live") / "synthetic-test-00"
     layout = write_synthetic_scene(root, SyntheticRoom(scan_spacing_m=1.5, scan_headings=6))

@@ -14,7 +14,7 @@ from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
 from eval import protocol as P
 from eval.episodes import Episode, StepRecord, accuracy_curve, read_results, summarise, write_results
-from eval.oracle_scene import build_oracle_dataset
+from policy.fixtures.oracle_scene import build_oracle_dataset
 
 STARTS = 6
 
@@ -119,7 +119,7 @@ def test_camera_descent_takes_the_action_the_look_ahead_prefers(scene):
     """From a pose in the localisable half where only one turn leads to a confident frame, t+1 takes that turn."""
     from aclkit.uncertainty_format import read_lattice
     from eval.baselines import CameraDescent, DescentConfig, LookAhead
-    from policy.env import ActiveLocalizationEnv
+    from policy.agent.env import ActiveLocalizationEnv
 
     sid, d = scene
     env = ActiveLocalizationEnv([d], config=P.env_config(P.EvalConfig(), "camera-descent-t1"))
@@ -162,7 +162,7 @@ def test_markov_belief_tracks_the_truth_and_localises_while_moving(scene):
     the top 1% (the motion model is consistent with the environment's); the belief maximum reaches 20 cm / 90 deg
     within 20 steps in at least half the episodes (the pillar breaks the room's symmetry); a turn turns it."""
     from eval.markov import MarkovConfig, MarkovLocalisation
-    from policy.env import ActiveLocalizationEnv
+    from policy.agent.env import ActiveLocalizationEnv
 
     sid, d = scene
     env = ActiveLocalizationEnv([d], config=P.env_config(P.EvalConfig(), "markov"))
@@ -217,7 +217,7 @@ def test_parallel_run_reproduces_the_serial_run_and_reruns_skip(scene, tmp_path)
 
 
 def test_a_setting_added_later_keeps_the_keys_of_finished_results_at_its_old_default():
-    from policy.env import EnvConfig
+    from policy.agent.env import EnvConfig
 
     record = {"method": {"name": "random"}, "env": dataclasses.asdict(EnvConfig()), "starts": [[0.0, 1.0, 2.0]]}
     for path, default in P.KEY_OMITTED_AT_DEFAULT.items():  # each names a real setting whose default is that value
@@ -311,7 +311,7 @@ def test_an_exported_policy_runs_as_a_method(scene, tmp_path):
     """The learned-policy path end to end with an untrained network (the shipped checkpoint may not exist yet):
     the environment gets the policy's observation settings and the episode is the policy's."""
     from eval import methods as M
-    from policy.train import _build_policy, export_policy, load_config
+    from policy.agent.train import _build_policy, export_policy, load_config
 
     cfg = load_config("cpu-small")
     path = export_policy(_build_policy(cfg), cfg, tmp_path / "policy-untrained.zip")
@@ -331,7 +331,7 @@ def test_a_sampled_policy_draws_from_its_distribution_and_repeats_under_a_seed(s
     """``learned-sampled:`` acts by drawing from the policy's action distribution with the episode's seeded
     generator: a rerun repeats every action, and an untrained (near-uniform) network draws more than one action."""
     from eval import methods as M
-    from policy.train import _build_policy, export_policy, load_config, load_policy
+    from policy.agent.train import _build_policy, export_policy, load_config, load_policy
 
     cfg = load_config("cpu-small")
     path = export_policy(_build_policy(cfg), cfg, tmp_path / "policy-untrained.zip")
@@ -359,7 +359,7 @@ def test_a_sampled_policy_draws_from_its_distribution_and_repeats_under_a_seed(s
 
 def _observation(scene, env_config):
     """The first observation of an episode in the scene."""
-    from policy.env import ActiveLocalizationEnv
+    from policy.agent.env import ActiveLocalizationEnv
 
     env = ActiveLocalizationEnv(scenes=[scene[1]], config=env_config)
     obs, _ = env.reset(seed=0)
@@ -369,7 +369,7 @@ def _observation(scene, env_config):
 
 def test_the_report_says_which_scenes_lack_a_default_stage(tmp_path):
     from aclkit import fileio
-    from aclkit.build import SCENE_STAGES
+    from aclkit.stages import SCENE_STAGES
     from eval.cli import built_unlike_default
 
     scenes = []

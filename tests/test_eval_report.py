@@ -12,7 +12,7 @@ import pytest
 
 from eval import protocol as P
 from eval.report import write_report
-from eval.oracle_scene import build_oracle_dataset
+from policy.fixtures.oracle_scene import build_oracle_dataset
 
 
 def _chromium() -> str:

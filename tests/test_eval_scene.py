@@ -1,4 +1,4 @@
-"""The oracle scene (``eval.oracle_scene``) the harness tests run on passes the format's checks."""
+"""The oracle scene (``policy.fixtures.oracle_scene``) the harness tests run on passes the format's checks."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from aclkit import uncertainty_format as uf
-from eval.oracle_scene import build_oracle_scene
+from policy.fixtures.oracle_scene import build_oracle_scene
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
-from policy.network import ACLFeatures, MapCNN, NetworkConfig, PointNet, decode_map_tensor, policy_kwargs
-from policy.observations import (CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, ObservationConfig, decode_map,
+from policy.agent.network import ACLFeatures, MapCNN, NetworkConfig, PointNet, decode_map_tensor, policy_kwargs
+from policy.agent.observations import (CU_KEY, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY, ObservationConfig, decode_map,
                                  encode_map, observation_space)
 
 

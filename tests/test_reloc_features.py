@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from aclkit.conventions import Intrinsics
-from policy.features import DEPTH_CHANNEL, FeatureSet, Keypoints, compute_features, grid_keypoints, random_feature_set
+from policy.relocaliser.features import DEPTH_CHANNEL, FeatureSet, Keypoints, compute_features, grid_keypoints, random_feature_set
 
 
 def _tiny_frame() -> tuple[np.ndarray, np.ndarray]:

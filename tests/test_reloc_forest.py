@@ -9,8 +9,8 @@ import pytest
 
 from aclkit.exchange import read_7scenes_frame, read_7scenes_intrinsics
 from aclkit.fileio import FormatError
-from policy.features import compute_features, grid_keypoints
-from policy.forest import DEFAULT_FOREST, Forest, ForestTrainingConfig, load_default_forest, train_forest, train_tree
+from policy.relocaliser.features import compute_features, grid_keypoints
+from policy.relocaliser.forest import DEFAULT_FOREST, Forest, ForestTrainingConfig, load_default_forest, train_forest, train_tree
 
 TINY = ForestTrainingConfig(n_trees=2, max_depth=6, n_depth_features=8, n_colour_features=8,
                             examples_per_frame=1500, examples_per_tree=3000, candidate_features=8,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy.leaves import ModeConfig, Modes, Reservoirs, compute_modes, pixel_modes, update_modes
+from policy.relocaliser.leaves import ModeConfig, Modes, Reservoirs, compute_modes, pixel_modes, update_modes
 
 
 def test_reservoir_keeps_every_example_with_equal_probability():

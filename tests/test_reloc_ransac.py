@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from aclkit.conventions import pose_error, transform_points
-from policy.leaves import Modes
-from policy.ransac import RansacConfig, kabsch, preemptive_ransac
+from policy.relocaliser.leaves import Modes
+from policy.relocaliser.ransac import RansacConfig, kabsch, preemptive_ransac
 
 
 def _random_pose(rng) -> np.ndarray:

@@ -10,8 +10,8 @@ import pytest
 from aclkit.conventions import pose_error
 from aclkit.exchange import read_7scenes_frame, read_7scenes_intrinsics
 from aclkit.fileio import FormatError
-from policy.forest import load_default_forest
-from policy.relocaliser import Relocaliser, RelocaliserConfig
+from policy.relocaliser.forest import load_default_forest
+from policy.relocaliser.relocaliser import Relocaliser, RelocaliserConfig
 
 MAP = [f"frame-{i:06d}" for i in range(0, 50, 5)]
 QUERY = ["frame-000012", "frame-000027", "frame-000043"]
@@ -140,7 +140,7 @@ def test_config_rejects_unknown_fields():
 
 
 def test_fast_query_view_shares_the_adapted_leaves(adapted, data):
-    from policy.relocaliser import FAST_QUERY
+    from policy.relocaliser.relocaliser import FAST_QUERY
 
     intr, _, query = data
     fast = adapted.with_query_settings(FAST_QUERY)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from aclkit.exchange import read_7scenes_frame, read_7scenes_intrinsics
-from policy.renderer import Open3DRenderer
-from policy.scene_model import FusionConfig, build_scene_model, compare_depth, read_mesh
+from policy.scene.renderer import Open3DRenderer
+from policy.scene.model import FusionConfig, build_scene_model, compare_depth, read_mesh
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +59,7 @@ def test_nothing_to_fuse_raises(frames, tmp_path):
 def test_model_from_a_7scenes_folder(seven_scenes, tmp_path):
     import shutil
 
-    from policy.scene_model import build_scene_model_from_folder
+    from policy.scene.model import build_scene_model_from_folder
 
     src = tmp_path / "stream"
     src.mkdir()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from aclkit import fileio
-from policy.relocalise_tool import main, read_query_folder
+from policy.relocaliser.tool import main, read_query_folder
 
 
 def _link(src: Path, dst: Path, names: list[str], pose: bool = True) -> None:

@@ -14,7 +14,7 @@ from aclkit import fileio
 from aclkit.recipe import load_recipe
 from aclkit.scene_format import SceneLayout, TraversableMap, frame_paths, list_frames, read_stream, write_traversable_map
 from pipeline.basis_scan import plan_basis_scan
-from policy.renderer import MitsubaRenderer
+from policy.scene.renderer import MitsubaRenderer
 
 pytestmark = pytest.mark.blender
 HERE = Path(__file__).resolve().parent

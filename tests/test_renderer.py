@@ -10,7 +10,7 @@ import pytest
 from aclkit.conventions import Intrinsics, PlanarPose, world_from_cam_planar
 from aclkit.fileio import FormatError, read_mesh_ply, write_mesh_ply
 from aclkit.synthetic import box_room, checker_color
-from policy.renderer import MitsubaRenderer, Open3DRenderer
+from policy.scene.renderer import MitsubaRenderer, Open3DRenderer
 
 INTR = Intrinsics(160, 120, 120.0, 120.0, 80.0, 60.0)
 ROOM = (4.0, 3.0, 2.5)
@@ -156,7 +156,7 @@ def test_mesh_ply_round_trip_is_deterministic(tmp_path):
 def test_scene_renderer_prefers_the_lit_mesh_and_falls_back_to_the_albedo_mesh(tmp_path):
     from aclkit.scene_format import SceneLayout
     from pipeline.vertex_lighting import subdivide_long_edges
-    from policy.renderer import scene_mesh_for_rendering, scene_renderer
+    from policy.scene.renderer import scene_mesh_for_rendering, scene_renderer
 
     layout = SceneLayout(tmp_path / "scene")
     verts, tris, cols = box_room(ROOM, spacing=0.5, color_fn=CHECKER)
@@ -180,7 +180,7 @@ def test_scene_renderer_prefers_the_lit_mesh_and_falls_back_to_the_albedo_mesh(t
 def test_a_colour_that_cannot_be_interpolated_is_black_without_a_warning():
     import warnings
 
-    from policy.renderer import _assemble
+    from policy.scene.renderer import _assemble
 
     intr = Intrinsics(width=2, height=1, fx=1.0, fy=1.0, cx=1.0, cy=0.5)
     color = np.array([[np.nan, np.nan, np.nan], [10.4, 200.0, 300.0]])  # a hit whose colour came back NaN, a normal one

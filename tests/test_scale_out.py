@@ -22,7 +22,9 @@ from pathlib import Path
 
 import pytest
 
-from aclkit import build, fileio
+from aclkit import stages
+from aclkit import fileio
+from orchestrate import build
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import recipe_path
 from aclkit.scene_format import is_complete, read_build_failure
@@ -173,7 +175,7 @@ def _kill_first_eval_chunk(stop: threading.Event, killed: list[int], marker: Pat
 def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_path, ray_head, ray_temp):
     from eval import protocol as P
     from eval.episodes import read_results
-    from eval.oracle_scene import build_oracle_dataset
+    from policy.fixtures.oracle_scene import build_oracle_dataset
 
     scene = P.dataset_test_scenes(build_oracle_dataset(tmp_path / "oracle", scenes=1, test_starts=6))[0]
     methods = ["random", "camera-descent-t1"]
@@ -221,7 +223,7 @@ def test_a_full_disk_fails_the_scene_clearly_and_leaves_no_half_written_scene(tm
         (work / "half.txt").write_text("half")
         raise OSError(errno.ENOSPC, "No space left on device", str(work / "basis" / "scan.json"))
 
-    monkeypatch.setitem(build.SCENE_STAGES, "scan", full_disk)
+    monkeypatch.setitem(stages.SCENE_STAGES, "scan", full_disk)
     results = build.build_dataset(tiny_recipe(tmp_path), tmp_path / "data", stages=STAGES)
     assert [r.status for r in results] == ["failed", "failed"]
     assert "write error No space left on device" in results[0].detail and "scan.json" in results[0].detail

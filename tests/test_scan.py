@@ -164,7 +164,7 @@ def test_plan_basis_scan_reaches_the_target_then_stops(box_scene):
 def test_observable_surface_excludes_what_a_level_camera_never_sees(tmp_path):
     from aclkit.conventions import Intrinsics
     from pipeline.coverage import observable_points
-    from policy.renderer import MitsubaRenderer
+    from policy.scene.renderer import MitsubaRenderer
 
     fileio.write_mesh_ply(tmp_path / "room.ply", *box_room((4.0, 3.0, 2.5), spacing=0.25))
     intr = Intrinsics(80, 60, 60.0, 60.0, 40.0, 30.0)

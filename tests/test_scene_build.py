@@ -14,7 +14,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from aclkit.build import build_dataset, verify_dataset
+from orchestrate.build import build_dataset, verify_dataset
 from aclkit.fileio import read_mesh_ply, sha256_file
 from aclkit.recipe import load_recipe, scene_specs
 from aclkit.scene_format import SceneLayout, read_metadata, read_traversable_map, verify_manifest
@@ -65,7 +65,7 @@ def _build_cli(recipe: Path, scene_id: str, seed: int, out: Path) -> subprocess.
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """The tiny dataset built through aclkit.build, plus CLI rebuilds with the same and another seed."""
+    """The tiny dataset built through orchestrate.build, plus CLI rebuilds with the same and another seed."""
     root = tmp_path_factory.mktemp("tiny")
     recipe_file = root / "tiny.yaml"
     recipe_file.write_text(yaml.safe_dump(TINY))

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from aclkit.fileio import FormatError
-from policy.env import ActiveLocalizationEnv, EnvConfig
-from policy.observations import MOTION_KEY, ObservationConfig
-from policy.toy_scene import ToyScene, write_toy_scene
-from policy.train import (CONFIG_DIR, PPOConfig, TrainConfig, available_configs, config_from_dict, config_to_dict,
+from policy.agent.env import ActiveLocalizationEnv, EnvConfig
+from policy.agent.observations import MOTION_KEY, ObservationConfig
+from policy.fixtures.toy_scene import ToyScene, write_toy_scene
+from policy.agent.train import (CONFIG_DIR, PPOConfig, TrainConfig, available_configs, config_from_dict, config_to_dict,
                           latest_checkpoint, load_config, load_policy, resolve_scenes, scene_stages, train)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -169,11 +169,11 @@ def test_load_policy_rejects_other_files(tmp_path):
 def test_make_train_target_runs_the_trainer_with_the_named_config():
     out = subprocess.run(["make", "-n", "train", "CONFIG=paper"], cwd=REPO, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert "policy.train --config paper" in out.stdout
+    assert "policy.agent.train --config paper" in out.stdout
 
 
 def test_comparison_agents_on_the_toy_scene(toy):
-    from policy.compare import RandomAgent, TurnAroundAgent, run_agents, summarise
+    from policy.agent.compare import RandomAgent, TurnAroundAgent, run_agents, summarise
 
     env_cfg = EnvConfig(max_steps=30, observation=ObservationConfig(n_points=64, hit_frame_width=32, use_camera_map=False))
     res = run_agents([str(toy.root)], [RandomAgent(), TurnAroundAgent()], env_cfg, per_scene=6, progress=False)
@@ -204,7 +204,7 @@ def test_the_shipped_checkpoint_loads_and_acts(toy, name):
     assert policy.act(obs) in (0, 1, 2)
     batch = {k: np.stack([v, v]) for k, v in obs.items()}
     assert policy.act_batch(batch).shape == (2,)
-    from policy.compare import PolicyAgent
+    from policy.agent.compare import PolicyAgent
 
     sampled = PolicyAgent(policy, "policy-sampled", deterministic=False)
     draws = []

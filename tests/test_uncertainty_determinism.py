@@ -11,7 +11,7 @@ from aclkit import fileio
 from aclkit import uncertainty_format as uf
 from aclkit.recipe import UncertaintyParams
 from aclkit.scene_format import SceneLayout
-from policy import uncertainty_maps as um
+from policy.scene_uncertainty import stage as um
 
 TINY = UncertaintyParams(lattice_spacing_m=1.0, n_cd=3, n_wd_r=16, n_wd_p=1024, test_starts=10,
                          cd_chunk_nodes=3, wd_chunk_frames=5)

@@ -1,6 +1,6 @@
 """The uncertainty stage: U_cd on the pose lattice, U_wd on the scene model's points, test starts, file format.
 
-The synthetic room (policy.synthetic_scene) is textured for x < 3 m and plain
+The synthetic room (policy.fixtures.synthetic_scene) is textured for x < 3 m and plain
 paint beyond, so both maps must find the plain half harder. The stage runs
 once per module with a small lattice and few frames, through the process pool.
 """
@@ -18,15 +18,16 @@ import pytest
 
 from aclkit import fileio
 from aclkit import uncertainty_format as uf
-from aclkit.build import SCENE_STAGES, stage_function
+from orchestrate.build import stage_function
+from aclkit.stages import SCENE_STAGES
 from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
 from aclkit.recipe import UncertaintyParams, load_recipe, to_dict
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, write_traversable_map
-from policy import uncertainty_maps as um
-from policy.synthetic_scene import SyntheticRoom
-from policy.test_starts import select_test_starts
-from policy.world_uncertainty import LeafExamples, routing_misses
+from policy.scene_uncertainty import stage as um
+from policy.fixtures.synthetic_scene import SyntheticRoom
+from policy.scene_uncertainty.test_starts import select_test_starts
+from policy.scene_uncertainty.world_driven import LeafExamples, routing_misses
 
 SPLIT_X = SyntheticRoom().split_x
 SMALL = UncertaintyParams(lattice_spacing_m=0.75, n_cd=4, n_wd_r=60, n_wd_p=2048, test_starts=20,
@@ -224,7 +225,7 @@ def test_lattice_nodes_cover_every_traversable_cell():
 
 
 def test_routing_misses_match_a_brute_force_search():
-    from policy.leaves import Reservoirs
+    from policy.relocaliser.leaves import Reservoirs
 
     rng = np.random.default_rng(1)
     res = Reservoirs(50, 64)
@@ -381,7 +382,7 @@ def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch
 def test_worker_reads_world_driven_points_through_the_guarded_reader(tmp_path):
     """A lattice worker's U_wd points come from the format's reader: a damaged file is a FormatError
     that names it, not a raw numpy error inside a spawned worker."""
-    from policy.uncertainty_maps import SceneWorker
+    from policy.scene_uncertainty.stage import SceneWorker
 
     worker = SceneWorker.__new__(SceneWorker)  # only the U_wd part: no renderer or relocaliser needed
     worker.scene_dir, worker._wd = tmp_path, None

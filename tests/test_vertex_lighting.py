@@ -16,7 +16,7 @@ from aclkit.scene_format import Frame, SceneLayout, write_frame, write_intrinsic
 from aclkit.synthetic import box_room, grid_quad
 from pipeline import vertex_lighting as vl
 from pipeline.mesh_export import AreaEmitter, mitsuba_scene_xml
-from policy.renderer import Open3DRenderer
+from policy.scene.renderer import Open3DRenderer
 
 ROOM = (3.0, 2.5, 2.5)
 # A ceiling panel (0.4 m square, 1 mm below its fitting), emitting down.

@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 
 from aclkit.conventions import Intrinsics
 from aclkit.scene_format import TraversableMap
-from policy.motion import ACTION_NAMES
+from policy.agent.motion import ACTION_NAMES
 
 MAP_KEY, POINTS_KEY, CU_KEY, VALID_KEY = "camera_map", "world_points", "camera_uncertainty", "has_estimate"
 MOTION_KEY = "last_motion"  # with ObservationConfig.motion_feedback: the last action (one-hot) and its collision flag

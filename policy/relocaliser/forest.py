@@ -2,7 +2,7 @@
 
 The split parameters (one feature index and one threshold per internal node)
 are trained once, on scenes other than the one being localised, and never
-change afterwards; a new scene only refills the leaves (``policy.leaves``).
+change afterwards; a new scene only refills the leaves (``policy.relocaliser.leaves``).
 
 Training is the classic greedy scene-coordinate regression (Shotton et al.
 2013, the scoreforests code the relocaliser was built on): each node draws
@@ -31,13 +31,13 @@ from aclkit import fileio
 from aclkit.conventions import Intrinsics, transform_points
 from aclkit.fileio import FormatError
 from aclkit.scene_format import Frame
-from policy.features import FeatureSet, Keypoints, compute_features, grid_keypoints, random_feature_set, route_kernel
+from policy.relocaliser.features import FeatureSet, Keypoints, compute_features, grid_keypoints, random_feature_set, route_kernel
 
 log = logging.getLogger("aclkit.policy.forest")
 
 FOREST_FORMAT = "aclkit-forest"
 FOREST_FORMAT_VERSION = 1
-ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
+ARTIFACT_DIR = Path(__file__).resolve().parents[1] / "artifacts"
 DEFAULT_FOREST = ARTIFACT_DIR / "forest-acl-synthetic-train-t5-d15.npz"
 
 
@@ -163,7 +163,7 @@ class Forest:
     @classmethod
     def load(cls, path: Path | str) -> "Forest":
         """Read an artifact written by ``save``; FormatError on anything unexpected."""
-        with fileio.read_npz(path, "forest artifact", "rebuild it: python -m policy.forest") as z:
+        with fileio.read_npz(path, "forest artifact", "rebuild it: python -m policy.relocaliser.forest") as z:
             return cls.from_arrays(z, path)
 
     def validate(self, where: Path | str = "forest") -> None:
@@ -394,8 +394,8 @@ def train_forest(sequences: Sequence[tuple[Intrinsics, Sequence[Frame]]], config
 
 # The shared real frames lie beside the clone (as tests/conftest.py expects); the
 # benchmarks evaluate on them, and they are a novel scene for the shipped forest.
-REDKITCHEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen"
-DEFAULT_DATASET = Path(__file__).resolve().parents[1] / "data" / "acl-synthetic"
+REDKITCHEN = Path(__file__).resolve().parents[3] / "shared" / "data" / "7scenes-redkitchen"
+DEFAULT_DATASET = Path(__file__).resolve().parents[2] / "data" / "acl-synthetic"
 DEFAULT_STREAM = "seq-50cm-60deg"
 DEFAULT_SEED = 20170721
 
@@ -428,6 +428,6 @@ def load_default_forest() -> Forest:
     return Forest.load(DEFAULT_FOREST)
 
 
-if __name__ == "__main__":  # python -m policy.forest: rebuild the shipped artifact
+if __name__ == "__main__":  # python -m policy.relocaliser.forest: rebuild the shipped artifact
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     print(build_default_forest())

@@ -180,7 +180,7 @@ def compute_features(color: np.ndarray, depth: np.ndarray, kp: Keypoints, featur
 
 @nb.njit(cache=True, parallel=True)
 def route_kernel(depth, color, xs, ys, ds, offsets, channels, feature, threshold, left, leaf, roots, out):
-    """Route keypoints through a forest (layout in ``policy.forest``), evaluating features lazily.
+    """Route keypoints through a forest (layout in ``policy.relocaliser.forest``), evaluating features lazily.
 
     Lives beside ``feature_value`` on purpose: numba's on-disk cache keys on
     the defining file, so a kernel that inlines ``feature_value`` from another

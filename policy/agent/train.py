@@ -1,6 +1,6 @@
 """PPO training of the active-localisation policy (Stable-Baselines3), and the shipped-policy format.
 
-``make train CONFIG=<name>`` (``python -m policy.train --config <name>``) reads
+``make train CONFIG=<name>`` (``python -m policy.agent.train --config <name>``) reads
 ``policy/configs/<name>.yaml`` (or a path): a ``TrainConfig`` with the
 environment, network and PPO settings, every default visible below. A run
 writes to ``<out_dir>/<name>/``::
@@ -44,8 +44,8 @@ import numpy as np
 from aclkit import fileio
 from aclkit.fileio import FormatError
 from aclkit.recipe import REPO_ROOT, from_dict
-from policy.env import EnvConfig
-from policy.network import NetworkConfig
+from policy.agent.env import EnvConfig
+from policy.agent.network import NetworkConfig
 
 log = logging.getLogger("aclkit.policy.train")
 
@@ -83,7 +83,7 @@ class TrainConfig:
     scenes: list[str]
     total_timesteps: int
     description: str = ""
-    eval_scenes: list[str] = field(default_factory=list)  # held out; used by policy.compare
+    eval_scenes: list[str] = field(default_factory=list)  # held out; used by policy.agent.compare
     skip_incomplete_scenes: bool = False  # True: train on the scenes that have their uncertainty stage, warn
     n_envs: int = 4
     vec_env: str = "dummy"  # "dummy" (in-process) or "subproc" (one process per environment)
@@ -183,7 +183,7 @@ def resolve_scenes(patterns: list[str], need_lattice: bool, skip_incomplete: boo
         log.warning("skipping %d scene(s) without uncertainty outputs: %s", len(missing), [m.name for m in missing])
     if not usable:
         raise FormatError(patterns[0], "no usable scene")
-    from aclkit.build import lacking_default_stages
+    from aclkit.stages import lacking_default_stages
 
     for s in usable:
         if lacking := lacking_default_stages(s):
@@ -268,7 +268,7 @@ def linear_schedule(lr: float):
 def build_model(cfg: TrainConfig, vec_env, tb_dir: Path | None):
     from stable_baselines3 import PPO
 
-    from policy.network import policy_kwargs
+    from policy.agent.network import policy_kwargs
 
     p = cfg.ppo
     lr = linear_schedule(p.learning_rate) if p.lr_schedule == "linear" else p.learning_rate
@@ -356,7 +356,7 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
 def scene_stages(scenes: list[Path]) -> dict[str, list[str] | None]:
     """The stages each training scene was built with (its manifest's record; None: no manifest), so an
     exported policy says what kind of data it learned from."""
-    from aclkit.build import built_stages
+    from aclkit.stages import built_stages
 
     return {s.name: built_stages(s) for s in scenes}
 
@@ -426,9 +426,9 @@ def _build_policy(cfg: TrainConfig, device: str = "cpu"):
     from gymnasium import spaces
     from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
-    from policy.motion import ACTION_NAMES
-    from policy.network import policy_kwargs
-    from policy.observations import observation_space
+    from policy.agent.motion import ACTION_NAMES
+    from policy.agent.network import policy_kwargs
+    from policy.agent.observations import observation_space
 
     pol = MultiInputActorCriticPolicy(observation_space(cfg.env.observation), spaces.Discrete(len(ACTION_NAMES)),
                                       lambda _: 0.0, **policy_kwargs(cfg.network))
@@ -482,7 +482,7 @@ def load_policy(path: Path | str, device: str = "cpu") -> TrainedPolicy:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m policy.train", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m policy.agent.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="cpu-small",
                     help=f"configuration name in policy/configs/ or a YAML path (available: {available_configs()})")
     ap.add_argument("--out", type=Path, default=None, help="run folder (default: <out_dir>/<name>)")

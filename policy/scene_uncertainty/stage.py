@@ -8,7 +8,7 @@ Outputs (format: ``aclkit.uncertainty_format``, ``datasets/FORMAT.md``)::
     uncertainty/camera_driven.npy, .png    U_cd on the traversable map's grid (-1 off the map), colour bar
     uncertainty/agreement.png              U_cd and U_wd side by side (the paper's Figure 3) and their agreement
     uncertainty/info.json                  settings, statistics, timings
-    test_starts.txt                        the start poses (``policy.test_starts``)
+    test_starts.txt                        the start poses (``policy.scene_uncertainty.test_starts``)
 
 U_cd (paper Sec. 3.2): every node of a square lattice of traversable
 positions (``lattice_spacing_m``) is rendered at N_cd uniformly spaced
@@ -16,12 +16,12 @@ headings with the fast renderer at the dense basis stream's intrinsics and
 localised with the adapted relocaliser (``FAST_QUERY``);
 U_cd = 1 - the fraction of frames whose hypothesis 0 is within lambda_cd.
 Every hypothesis, its error and the camera uncertainty of hypothesis 0
-(``policy.camera_uncertainty``) are kept in the lattice, so the environment
+(``policy.camera_uncertainty.icp``) are kept in the lattice, so the environment
 can replay any lattice pose without rendering or localising. A traversable
 cell of the map takes the U_cd of its nearest node: that is exactly what the
 environment's cached mode, which snaps poses to the nearest node, sees.
 
-U_wd: ``policy.world_uncertainty``. It is computed first, so that every
+U_wd: ``policy.scene_uncertainty.world_driven``. It is computed first, so that every
 lattice frame can also record the mean U_wd of the points it sees; how that
 relates to the frame's success and the node's U_cd measures how well the two
 maps agree (the paper's Figure 3 claim; ``agreement``).
@@ -122,8 +122,8 @@ class SceneWorker:
         ~25 short parallel kernels that each wait for their slowest thread, so on a shared machine one
         thread is several times faster (measured 62 ms against 390 ms at 320x240 under load). A worker
         process (``own_process``) also sets its Dr.Jit and numba thread pools to ``threads``."""
-        from policy.relocaliser import FAST_QUERY, Relocaliser
-        from policy.renderer import scene_renderer
+        from policy.relocaliser.relocaliser import FAST_QUERY, Relocaliser
+        from policy.scene.renderer import scene_renderer
 
         self.scene_dir = Path(scene_dir)
         self.intr = intr
@@ -147,7 +147,7 @@ class SceneWorker:
 
     @property
     def examples(self):
-        from policy.world_uncertainty import LeafExamples
+        from policy.scene_uncertainty.world_driven import LeafExamples
 
         if self._examples is None:
             self._examples = LeafExamples.from_relocaliser(self.reloc)
@@ -156,7 +156,7 @@ class SceneWorker:
     @property
     def icp(self):
         if self._icp is None:
-            from policy.camera_uncertainty import CameraUncertaintyEstimator
+            from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
 
             self._icp = CameraUncertaintyEstimator(self.scene_dir, self.intr)
         return self._icp
@@ -165,8 +165,8 @@ class SceneWorker:
     def stop_checker(self):
         """Measures the stop-rule evidence of candidates (refined U_cu, the other hypotheses' checks)."""
         if self._stop_checker is None:
-            from policy.camera_uncertainty import (AMBIGUITY_RULE, REFINE_ICP, CameraUncertaintyEstimator,
-                                                   StopRuleChecker)
+            from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
+            from policy.camera_uncertainty.stop_rules import AMBIGUITY_RULE, REFINE_ICP, StopRuleChecker
 
             self._stop_checker = StopRuleChecker(AMBIGUITY_RULE, self.icp,
                                                  CameraUncertaintyEstimator(self.scene_dir, self.intr, REFINE_ICP))
@@ -267,7 +267,7 @@ def _stop_evidence(wk: SceneWorker, frame, found: list, i: int, j: int, cu_deg: 
                    stop: dict[str, np.ndarray]) -> None:
     """U_cu of hypothesis 0 into cu_deg / cu_cm [i, j], its overlaps, and for a stop candidate (U_cu below
     STOP_EVIDENCE_BELOW) the refined U_cu and the other hypotheses' checks, into ``stop``."""
-    from policy.camera_uncertainty import STOP_EVIDENCE_BELOW
+    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW
 
     checker = wk.stop_checker
     estimate = found[0].world_from_cam
@@ -294,7 +294,8 @@ def _stop_evidence(wk: SceneWorker, frame, found: list, i: int, j: int, cu_deg: 
 def lattice_stop_rules(lat: uf.PoseLattice, success: np.ndarray) -> dict[str, Any] | None:
     """Share of frames each stop rule of ``STOP_RULES`` stops on (5 / 5), its precision and recall against
     ``success`` (N, K); None for a lattice without stop-rule evidence."""
-    from policy.camera_uncertainty import STOP_RULES, CameraUncertainty, lattice_stop_evidence
+    from policy.camera_uncertainty.stop_rules import STOP_RULES, lattice_stop_evidence
+    from policy.camera_uncertainty.uncertainty import CameraUncertainty
 
     if lat.stop is None:
         return None
@@ -318,8 +319,8 @@ def _clip_cu(value: float) -> float:
 
 def _wd_task(task: dict) -> dict:
     """Render a batch of random frames, test their pixels' routing and count them onto the candidates."""
-    from policy.relocaliser import numba_threads
-    from policy.world_uncertainty import render_chunk_counts
+    from policy.relocaliser.relocaliser import numba_threads
+    from policy.scene_uncertainty.world_driven import render_chunk_counts
 
     wk = _WORKER
     t0 = time.perf_counter()
@@ -426,8 +427,9 @@ def world_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, in
 
 def lattice_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, intr: Intrinsics,
                      world_key: str) -> dict[str, Any]:
-    from policy.camera_uncertainty import DEFAULT_ICP, REFINE_ICP, STOP_EVIDENCE_BELOW
-    from policy.relocaliser import FAST_QUERY
+    from policy.camera_uncertainty.icp import DEFAULT_ICP
+    from policy.camera_uncertainty.stop_rules import REFINE_ICP, STOP_EVIDENCE_BELOW
+    from policy.relocaliser.relocaliser import FAST_QUERY
 
     return {"lattice_spacing_m": params.lattice_spacing_m, "n_cd": params.n_cd, "seed": [seed, params.seed_stream],
             "intrinsics": dataclasses.asdict(intr), "query": FAST_QUERY.to_dict(),
@@ -458,7 +460,7 @@ def _clear_caches(folder: Path, prefix: str, keep_key: str | None = None) -> Non
 def compute_world_driven(layout: SceneLayout, params: UncertaintyParams, seed: int, intr: Intrinsics,
                          pool: WorkerPool) -> tuple[np.ndarray, dict[str, Any], bool]:
     """U_wd points (P, 4), their info record and whether a finished result was reused."""
-    from policy.world_uncertainty import candidate_points, random_traversable_poses, select_points
+    from policy.scene_uncertainty.world_driven import candidate_points, random_traversable_poses, select_points
 
     folder = layout.uncertainty
     settings = world_settings(layout, params, seed, intr)
@@ -583,7 +585,7 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
     if not filled.all():
         raise RuntimeError(f"{folder}: {int((~filled).sum())} lattice nodes have no result")
     seen_mean = np.where(full["seen_cnt"] > 0, full["seen_sum"] / np.maximum(full["seen_cnt"], 1), np.nan)
-    from policy.camera_uncertainty import STOP_EVIDENCE_BELOW
+    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW
 
     stop = uf.LatticeStopEvidence(STOP_EVIDENCE_BELOW,
                                   *(full[f"stop_{name}"] for name in uf.LatticeStopEvidence.ARRAYS))
@@ -751,7 +753,7 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
                       workers: int | None = None) -> dict[str, Any]:
     """Write every output of the stage into ``scene_dir`` (a scene folder with model/ and relocaliser/);
     returns the info record (also ``uncertainty/info.json``). ``workers`` overrides ``params.workers``."""
-    from policy.test_starts import select_test_starts
+    from policy.scene_uncertainty.test_starts import select_test_starts
 
     params = params or UncertaintyParams()
     layout = SceneLayout(scene_dir)
@@ -832,9 +834,9 @@ def stage_uncertainty(spec: Any, recipe_file: Path, work: Path) -> str | None:
     from aclkit.recipe import load_recipe
 
     try:
-        import policy.camera_uncertainty  # noqa: F401  (the lattice needs the ICP camera uncertainty)
+        import policy.camera_uncertainty.icp  # noqa: F401  (the lattice needs the ICP camera uncertainty)
     except ImportError as e:
-        return f"policy.camera_uncertainty is not available: {e}"
+        return f"policy.camera_uncertainty.icp is not available: {e}"
     params = load_recipe(recipe_file).uncertainty
     try:
         build_uncertainty(work, params, seed=int(spec.seed))

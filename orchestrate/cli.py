@@ -9,14 +9,15 @@ import sys
 from pathlib import Path
 
 from aclkit import recipe as recipes
-from aclkit.build import SCENE_STAGES
+from aclkit.stages import SCENE_STAGES
 from aclkit.fileio import FormatError
 
 log = logging.getLogger("aclkit")
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    from aclkit.build import StageListError, StageMissing, build_dataset, summary_table
+    from orchestrate.build import StageMissing, build_dataset, summary_table
+    from aclkit.stages import StageListError
     from aclkit.executor import ExecutorConfig
 
     out = Path(args.out) if args.out else Path("data") / recipes.load_recipe(args.recipe).name
@@ -47,7 +48,7 @@ def cmd_scenes(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from aclkit.build import verify_dataset
+    from orchestrate.build import verify_dataset
     from aclkit.scene_format import verify_manifest
 
     folder = Path(args.folder)
@@ -83,7 +84,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from aclkit.benchrun import run_benchmarks
+    from orchestrate.benchrun import run_benchmarks
 
     return run_benchmarks(args.names)
 
@@ -140,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from aclkit import qa  # these register their own sub-commands and options
     from eval import cli as eval_cli
-    from policy import relocalise_tool
+    from policy.relocaliser import tool as relocalise_tool
 
     qa.add_parser(sub)
     relocalise_tool.add_parser(sub)

@@ -1,7 +1,7 @@
 """Does the stop rule tell the truth? The paper's Figure 4 and "Analysis of camera uncertainty".
 
 For random samples in the test scenes of one or more datasets, compare the
-camera uncertainty U_cu (``policy.camera_uncertainty``) with the true error
+camera uncertainty U_cu (``policy.camera_uncertainty.icp``) with the true error
 of the pose estimate it judges, and measure the stop rule's precision: of the
 samples where U_cu says "within 5 cm / 5 deg", the share truly within (the
 paper: 94.14%, 2362 of 2509, over 4500 samples; and 83.57% for the coarse
@@ -33,7 +33,7 @@ How a sample is drawn (scene s, index i, all randomness from
   and the ICP check of every other relocaliser hypothesis of the frame (for
   the perturbed kind, whose estimate is not the relocaliser's, the frame is
   localised for this and all its hypotheses are rivals). Every rule of
-  ``policy.camera_uncertainty`` (``StopRule``) is then decided from the rows
+  ``policy.camera_uncertainty.icp`` (``StopRule``) is then decided from the rows
   by ``StopRule.fires``, the definition the environment uses.
 
 Honesty protocol: the rules' settings are chosen on the train split
@@ -49,8 +49,8 @@ under ``rules``; what the extra evidence costs; the paper-config
 comparison), ``stop_rule_histogram.png`` (true error against U_cu: rotation,
 translation, and their maximum, whose "< 5" is the stop rule).
 
-    python -m policy.stop_rule_analysis --data data/acl-synthetic --split train --grid --samples 3000 --out OUT1
-    python -m policy.stop_rule_analysis --data data/acl-synthetic --samples 4500 --paper-every 10 --out OUT2
+    python -m policy.camera_uncertainty.analysis --data data/acl-synthetic --split train --grid --samples 3000 --out OUT1
+    python -m policy.camera_uncertainty.analysis --data data/acl-synthetic --samples 4500 --paper-every 10 --out OUT2
 """
 
 from __future__ import annotations
@@ -82,13 +82,13 @@ LARGE_PERTURBATION = 40.0  # M for the other half
 ROW_FIELDS = ("index", "kind", "x", "y", "yaw", "true_deg", "true_cm", "cu_deg", "cu_cm", "converged", "overlap",
               "source_overlap", "ms", "n_hypotheses", "refined_deg", "refined_cm", "refined_converged", "refine_ms",
               "rivals", "rivals_ms", "paper_deg", "paper_cm", "paper_converged", "paper_overlap", "paper_ms")
-# A rival: another relocaliser hypothesis of the frame, checked by ICP (policy.camera_uncertainty.RivalEvidence)
+# A rival: another relocaliser hypothesis of the frame, checked by ICP (policy.camera_uncertainty.stop_rules.RivalEvidence)
 RIVAL_FIELDS = ("hypothesis", "deg", "cm", "converged", "overlap", "separation_deg", "separation_cm")
 ROW_VERSION = 3  # bump when what a row holds or how it is drawn changes: old caches are then refused
 # The extra evidence (refined U_cu, rivals) is measured for every sample whose U_cu is below this (the
 # coarsest threshold), whatever the overlaps: every rule evaluated here can then be scored from the rows.
-EXTRA_BELOW = 20.0  # = policy.camera_uncertainty.STOP_EVIDENCE_BELOW (checked in summarise), >= max(THRESHOLDS)
-# Reference-overlap minimums evaluated on top of the paper's rule (policy.camera_uncertainty.CHECKED_ICP uses 0.8)
+EXTRA_BELOW = 20.0  # = policy.camera_uncertainty.stop_rules.STOP_EVIDENCE_BELOW (checked in summarise), >= max(THRESHOLDS)
+# Reference-overlap minimums evaluated on top of the paper's rule (policy.camera_uncertainty.icp.CHECKED_ICP uses 0.8)
 OVERLAP_GATES = (0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)
 
 
@@ -189,10 +189,11 @@ class SceneSampler:
     """What a worker needs for one scene: renderer, relocaliser, estimators, free cells."""
 
     def __init__(self, root: Path, paper: bool, threads: int | None):
-        from policy.camera_uncertainty import (AMBIGUITY_RULE, DEFAULT_ICP, PAPER_ICP, REFINE_ICP,
-                                               CameraUncertaintyEstimator, StopRuleChecker)
-        from policy.relocaliser import FAST_QUERY, Relocaliser
-        from policy.renderer import scene_renderer
+        from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
+        from policy.camera_uncertainty.icp import DEFAULT_ICP, PAPER_ICP
+        from policy.camera_uncertainty.stop_rules import AMBIGUITY_RULE, REFINE_ICP, StopRuleChecker
+        from policy.relocaliser.relocaliser import FAST_QUERY, Relocaliser
+        from policy.scene.renderer import scene_renderer
 
         layout = SceneLayout(root)
         self.scene_id = root.name
@@ -328,10 +329,11 @@ def write_chunk(path: Path, settings: AnalysisSettings, rows: list[dict[str, Any
 
 
 def _settings_key(settings: AnalysisSettings) -> dict[str, Any]:
-    from policy.camera_uncertainty import DEFAULT_ICP, PAPER_ICP, REFINE_ICP, STOP_EVIDENCE_BELOW
+    from policy.camera_uncertainty.icp import DEFAULT_ICP, PAPER_ICP
+    from policy.camera_uncertainty.stop_rules import REFINE_ICP, STOP_EVIDENCE_BELOW
 
     if EXTRA_BELOW != STOP_EVIDENCE_BELOW or EXTRA_BELOW < max(THRESHOLDS):
-        raise RuntimeError("EXTRA_BELOW must equal policy.camera_uncertainty.STOP_EVIDENCE_BELOW and cover THRESHOLDS")
+        raise RuntimeError("EXTRA_BELOW must equal policy.camera_uncertainty.stop_rules.STOP_EVIDENCE_BELOW and cover THRESHOLDS")
     # chunk size only groups rows; it does not change them
     return {"row_version": ROW_VERSION, "seed": settings.seed, "paper_every": settings.paper_every,
             "icp": dataclasses.asdict(DEFAULT_ICP), "refine_icp": dataclasses.asdict(REFINE_ICP),
@@ -389,7 +391,8 @@ def _columns(rows: list[dict[str, Any]], prefix: str = "cu", min_overlap: float 
 
 def row_evidence(r: dict[str, Any]):
     """The ``StopEvidence`` a row holds (refined U_cu and rivals None where they were not measured)."""
-    from policy.camera_uncertainty import CameraUncertainty, RivalEvidence, StopEvidence
+    from policy.camera_uncertainty.stop_rules import RivalEvidence, StopEvidence
+    from policy.camera_uncertainty.uncertainty import CameraUncertainty
 
     u = CameraUncertainty(_num(r["cu_deg"]), _num(r["cu_cm"]), bool(r["converged"]))
     refined = (None if r["refined_deg"] is None else
@@ -402,7 +405,7 @@ def row_evidence(r: dict[str, Any]):
 
 def named_rules() -> dict[str, Any]:
     """The rules scored in every block: the paper's, the old overlap check, ours and its two halves."""
-    from policy.camera_uncertainty import AMBIGUITY_RULE, CHECKED_RULE, PAPER_RULE
+    from policy.camera_uncertainty.stop_rules import AMBIGUITY_RULE, CHECKED_RULE, PAPER_RULE
 
     return {"paper": PAPER_RULE, "checked": CHECKED_RULE, "ambiguity": AMBIGUITY_RULE,
             "ambiguity_without_refine": dataclasses.replace(AMBIGUITY_RULE, refine=None),
@@ -423,7 +426,7 @@ GRID_RIVAL_FACTOR = (1.0, 2.0)
 
 def rule_grid(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Precision / recall, overall and per kind at both thresholds, of every rule of the grid."""
-    from policy.camera_uncertainty import REFINE_ICP, StopRule
+    from policy.camera_uncertainty.stop_rules import REFINE_ICP, StopRule
 
     evidence = [row_evidence(r) for r in rows]
     td, tc = _columns(rows)[:2]
@@ -658,7 +661,8 @@ def run_analysis(datasets: list[Path], n_samples: int, out: Path, settings: Anal
                 for r in read_chunk(chunk_path(out, root.name, c), settings) if r["index"] < n]
         rows_by_scene[root.name] = rows
     summary = summarise(rows_by_scene, grid)
-    from policy.camera_uncertainty import CHECKED_ICP, DEFAULT_ICP, PAPER_ICP, REFINE_ICP
+    from policy.camera_uncertainty.icp import CHECKED_ICP, DEFAULT_ICP, PAPER_ICP
+    from policy.camera_uncertainty.stop_rules import REFINE_ICP
 
     summary["settings"] = {"samples": n_samples, "split": split, "scenes": [str(s) for s in scenes],
                            "allocation": allocation, "seed": settings.seed, "paper_every": settings.paper_every,
@@ -682,7 +686,7 @@ def run_analysis(datasets: list[Path], n_samples: int, out: Path, settings: Anal
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m policy.stop_rule_analysis", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m policy.camera_uncertainty.analysis", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, action="append", required=True,
                         help="dataset folder (with scenes/); repeat for several. Its complete test scenes are used")
     parser.add_argument("--samples", type=int, default=4500, help="samples in total, spread evenly over the scenes")

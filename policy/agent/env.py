@@ -2,7 +2,7 @@
 
 An episode: the agent's camera starts somewhere on the traversable area of a
 dataset scene (one of ``scenes``, drawn per episode) and moves with three noisy
-actions (``policy.motion``) until the stop rule fires -- the camera uncertainty
+actions (``policy.agent.motion``) until the stop rule fires -- the camera uncertainty
 of the current estimate is within ``stop_cm`` / ``stop_deg`` -- or the step limit.
 
 Each step, at the true pose:
@@ -11,9 +11,9 @@ Each step, at the true pose:
   localise it (the scene's adapted ``Relocaliser`` with ``FAST_QUERY``
   settings; up to 4 hypotheses), compute the camera uncertainty of hypothesis 0
   (``CameraUncertaintyEstimator``: coloured ICP against the scene model), the
-  stop rule's verdict (``stop_rule``: ``policy.camera_uncertainty.STOP_RULES``;
+  stop rule's verdict (``stop_rule``: ``policy.camera_uncertainty.stop_rules.STOP_RULES``;
   the extra checks of a rule beyond the paper's run only when hypothesis 0
-  passes its own) and the observation (``policy.observations``). The rule
+  passes its own) and the observation (``policy.agent.observations``). The rule
   ``"ambiguity-motion"`` stops only on the second of two consecutive frames
   that both pass ``"ambiguity"`` and whose estimates the executed action
   explains (``motion_confirms``): a twin place that registers as well as the
@@ -60,15 +60,15 @@ from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, planar_from
                                 world_from_cam_planar)
 from aclkit.fileio import FormatError
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
-from policy.motion import ACTION_NAMES, MotionConfig, execute, motion_bounds, relative_motion
-from policy.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
+from policy.agent.motion import ACTION_NAMES, MotionConfig, execute, motion_bounds, relative_motion
+from policy.agent.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
                                  observation_space)
 
 MODES = ("live", "cached")
 STARTS = ("uniform", "hard", "mixed", "test")
 ICP_CONFIGS = ("default", "paper")
 # Each stop rule (EnvConfig.stop_rule) -> the per-frame rule it applies (a key of
-# policy.camera_uncertainty.STOP_RULES). A rule named after its per-frame rule judges each frame alone;
+# policy.camera_uncertainty.stop_rules.STOP_RULES). A rule named after its per-frame rule judges each frame alone;
 # "ambiguity-motion" also needs the previous frame (ActiveLocalizationEnv._stops).
 FRAME_RULES = {"paper": "paper", "checked": "checked", "ambiguity": "ambiguity", "ambiguity-motion": "ambiguity"}
 STOP_RULES = tuple(FRAME_RULES)
@@ -84,7 +84,7 @@ class EnvConfig:
     max_steps: int = 100  # the evaluation limit of the paper (its code trained with 200)
     stop_cm: float = 5.0  # lambda_cu: stop when the camera uncertainty is below both
     stop_deg: float = 5.0
-    # Which stop rule judges the estimate at those thresholds (policy.camera_uncertainty.STOP_RULES): "paper"
+    # Which stop rule judges the estimate at those thresholds (policy.camera_uncertainty.stop_rules.STOP_RULES): "paper"
     # (U_cu alone, the paper's), "checked" (plus the reference-overlap check), "ambiguity" (the default, ours:
     # overlap check, refined U_cu and no other hypothesis explaining the frame as well; 94.7% precision at 5/5
     # on the acl-synthetic test scenes against the paper rule's 84.8%, benchmarks/results/stop_rule_figure4.json),
@@ -105,7 +105,7 @@ class EnvConfig:
     hard_start_distance_m: float = 1.0  # a hard start is this far from every position with U_cd <= hard_start_ucd
     hard_start_ucd: float = 0.5
     start_retries: int = 20  # a drawn start where the stop rule already fires is drawn again
-    icp: str = "default"  # live mode: policy.camera_uncertainty DEFAULT_ICP or PAPER_ICP
+    icp: str = "default"  # live mode: policy.camera_uncertainty.icp DEFAULT_ICP or PAPER_ICP
     # Live mode: numba threads per relocaliser query (None: all cores). One by default: the environment runs
     # beside the learner or other workers, and a query's ~25 short parallel kernels each wait for their
     # slowest thread (on a busy 2-core machine: 130 ms with 1 thread against 500 ms with 2).
@@ -245,7 +245,7 @@ def scene_test_starts(root: str) -> tuple[PlanarPose, ...]:
 
 @functools.lru_cache(maxsize=None)
 def fast_renderer(root: str, intr: Intrinsics):
-    from policy.renderer import scene_renderer
+    from policy.scene.renderer import scene_renderer
 
     return scene_renderer(root, intr)
 
@@ -264,7 +264,7 @@ def set_render_threads(n: int) -> None:
 
 @functools.lru_cache(maxsize=None)
 def scene_relocaliser(root: str, threads: int | None):
-    from policy.relocaliser import FAST_QUERY, Relocaliser
+    from policy.relocaliser.relocaliser import FAST_QUERY, Relocaliser
 
     reloc = Relocaliser.load(_need(SceneLayout(root).relocaliser, "adapted relocaliser"))
     # The query settings the uncertainty stage used for the lattice, so both modes localise alike.
@@ -273,16 +273,17 @@ def scene_relocaliser(root: str, threads: int | None):
 
 @functools.lru_cache(maxsize=None)
 def scene_uncertainty_estimator(root: str, intr: Intrinsics, icp: str):
-    from policy import camera_uncertainty as cu
+    from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
+    from policy.camera_uncertainty.icp import DEFAULT_ICP, PAPER_ICP
 
-    return cu.CameraUncertaintyEstimator(root, intr, cu.PAPER_ICP if icp == "paper" else cu.DEFAULT_ICP)
+    return CameraUncertaintyEstimator(root, intr, PAPER_ICP if icp == "paper" else DEFAULT_ICP)
 
 
 def stop_rule(config: EnvConfig):
     """The per-frame ``StopRule`` of ``config.stop_rule`` at ``stop_cm`` / ``stop_deg``."""
-    from policy import camera_uncertainty as cu
+    from policy.camera_uncertainty.stop_rules import STOP_RULES
 
-    return cu.STOP_RULES[FRAME_RULES[config.stop_rule]].with_thresholds(config.stop_cm, config.stop_deg)
+    return STOP_RULES[FRAME_RULES[config.stop_rule]].with_thresholds(config.stop_cm, config.stop_deg)
 
 
 def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided: bool, config: EnvConfig) -> bool:
@@ -290,7 +291,7 @@ def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided
 
     Both are world_from_cam estimates that passed the per-frame stop rule, so each is trusted to
     ``stop_cm`` / ``stop_deg``; the action's nominal motion must then agree with theirs to within its noise
-    bound (``policy.motion.motion_bounds``) plus twice those thresholds, in position and in yaw.
+    bound (``policy.agent.motion.motion_bounds``) plus twice those thresholds, in position and in yaw.
     """
     try:
         a, b = planar_from_world_from_cam(before), planar_from_world_from_cam(after)
@@ -306,10 +307,11 @@ def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided
 @functools.lru_cache(maxsize=None)
 def scene_stop_checker(root: str, intr: Intrinsics, icp: str, rule):
     """The live mode's stop rule on one scene (the step's estimator shared; a refining one if the rule refines)."""
-    from policy import camera_uncertainty as cu
+    from policy.camera_uncertainty.estimator import CameraUncertaintyEstimator
+    from policy.camera_uncertainty.stop_rules import StopRuleChecker
 
-    refiner = cu.CameraUncertaintyEstimator(root, intr, rule.refine) if rule.refine is not None else None
-    return cu.StopRuleChecker(rule, scene_uncertainty_estimator(root, intr, icp), refiner)
+    refiner = CameraUncertaintyEstimator(root, intr, rule.refine) if rule.refine is not None else None
+    return StopRuleChecker(rule, scene_uncertainty_estimator(root, intr, icp), refiner)
 
 
 def check_lattice_serves(root: str, config: EnvConfig) -> None:
@@ -393,14 +395,15 @@ def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose) -> Per
 
 def lattice_stop(lattice, node: int, heading: int, config: EnvConfig) -> bool:
     """The stop rule's verdict on a lattice frame's hypothesis 0, from what the lattice stored."""
-    from policy import camera_uncertainty as cu
+    from policy.camera_uncertainty.stop_rules import lattice_stop_evidence
+    from policy.camera_uncertainty.uncertainty import CameraUncertainty
 
     rule = stop_rule(config)
     deg, cm = float(lattice.cu_deg[node, heading]), float(lattice.cu_cm[node, heading])
-    u = cu.CameraUncertainty(deg, cm, bool(lattice.n_hypotheses[node, heading] > 0) and max(deg, cm) < CU_MAX)
+    u = CameraUncertainty(deg, cm, bool(lattice.n_hypotheses[node, heading] > 0) and max(deg, cm) < CU_MAX)
     if lattice.stop is None:  # a version-1 lattice: U_cu only (check_lattice_serves refused the other rules)
         return u.confident(rule.cm, rule.deg)
-    return rule.fires(cu.lattice_stop_evidence(lattice.stop, node, heading, u))
+    return rule.fires(lattice_stop_evidence(lattice.stop, node, heading, u))
 
 
 # -------------------------------------------------------------------- the env

@@ -28,10 +28,10 @@ from aclkit import fileio
 from aclkit.conventions import Intrinsics, PoseError, check_rigid, transform_points
 from aclkit.fileio import FormatError
 from aclkit.scene_format import Frame
-from policy.features import grid_keypoints
-from policy.forest import Forest
-from policy.leaves import ModeConfig, Modes, Reservoirs, pixel_modes, update_modes
-from policy.ransac import Hypothesis, RansacConfig, preemptive_ransac
+from policy.relocaliser.features import grid_keypoints
+from policy.relocaliser.forest import Forest
+from policy.relocaliser.leaves import ModeConfig, Modes, Reservoirs, pixel_modes, update_modes
+from policy.relocaliser.ransac import Hypothesis, RansacConfig, preemptive_ransac
 
 log = logging.getLogger("aclkit.policy.relocaliser")
 

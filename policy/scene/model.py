@@ -26,7 +26,7 @@ import numpy as np
 
 from aclkit import fileio
 from aclkit.conventions import Intrinsics, invert_pose
-from aclkit.scene_format import Frame
+from aclkit.scene_format import Frame, SceneLayout
 
 log = logging.getLogger("aclkit.policy.scene_model")
 
@@ -214,3 +214,11 @@ def build_scene_model_from_folder(stream_dir: Path | str, out_dir: Path | str, c
 
     intr, frames = read_posed_folder(stream_dir, focal)
     return build_scene_model(frames, intr, out_dir, config)
+
+
+def stage_model(spec: Any, recipe_file: Path, work: Path) -> str | None:
+    """Fuse the scene model (TSDF mesh + point cloud) from the dense basis stream, as a user would have it."""
+    layout = SceneLayout(work)
+    plan = fileio.read_json(layout.scan_plan)
+    info = build_scene_model_from_folder(layout.stream(plan["stream"]), layout.scene_model)
+    return None if info["triangles"] > 0 else "the fused scene model has no triangles"

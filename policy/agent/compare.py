@@ -1,6 +1,6 @@
 """A small comparison of a trained policy with the random and turn-around agents, and cached vs live.
 
-``python -m policy.compare --policy policy/artifacts/policy-cpu-small.zip --scenes <scene> ...``
+``python -m policy.agent.compare --policy policy/artifacts/policy-cpu-small.zip --scenes <scene> ...``
 runs every agent from the same stored test starts (``<scene>/test_starts.txt``)
 with the same per-episode seeds (so the same motion noise) and prints, per
 agent: success rate at 5 cm / 5 deg of the final estimate, mean steps, the
@@ -39,8 +39,8 @@ import numpy as np
 from tqdm import tqdm
 
 from aclkit import fileio
-from policy.env import ActiveLocalizationEnv, EnvConfig, perceive_cached, scene_data
-from policy.motion import TURN_LEFT
+from policy.agent.env import ActiveLocalizationEnv, EnvConfig, perceive_cached, scene_data
+from policy.agent.motion import TURN_LEFT
 
 
 class Agent(Protocol):
@@ -176,7 +176,7 @@ def step_agreement(scenes: list[str], live_episodes: list[Episode], env_config: 
     live mode's agreement with itself, the most any cache could reach.
     """
     from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
-    from policy.env import perceive_live
+    from policy.agent.env import perceive_live
 
     data = {Path(s).name: scene_data(str(Path(s).resolve()), env_config.hard_start_distance_m,
                                      env_config.hard_start_ucd) for s in scenes}
@@ -226,10 +226,10 @@ def _ks(a: list[int], b: list[int]) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policy.train import load_policy
+    from policy.agent.train import load_policy
 
-    ap = argparse.ArgumentParser(prog="python -m policy.compare", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--policy", type=Path, help="exported policy zip (policy.train.load_policy)")
+    ap = argparse.ArgumentParser(prog="python -m policy.agent.compare", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", type=Path, help="exported policy zip (policy.agent.train.load_policy)")
     ap.add_argument("--scenes", nargs="+", required=True, help="held-out scene folders with test_starts.txt")
     ap.add_argument("--episodes", type=int, default=100, help="test starts per scene (0: only the agreement run)")
     ap.add_argument("--mode", default="cached", choices=["cached", "live"])

@@ -12,7 +12,7 @@
 Normalisation is GroupNorm, not BatchNorm: SB3 collects rollouts with the
 network in eval mode and updates it in train mode, and BatchNorm would change
 the log-probabilities between the two (``shared/reference/toolchain.md``).
-The map arrives as uint8 (``policy.observations.encode_map``) and is decoded
+The map arrives as uint8 (``policy.agent.observations.encode_map``) and is decoded
 here, so the policy must be built with ``normalize_images=False``
 (``policy_kwargs`` does that).
 """
@@ -26,7 +26,7 @@ from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-from policy.observations import CU_KEY, CU_MAX, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY
+from policy.agent.observations import CU_KEY, CU_MAX, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Inputs are the valid keypoints of one frame: camera-frame points (N, 3)
 metres, their RGB colours (N, 3), and for each the indices of its candidate
-modes (N, K) (``policy.leaves.pixel_modes``) into a ``Modes`` table.
+modes (N, K) (``policy.relocaliser.leaves.pixel_modes``) into a ``Modes`` table.
 
 1. Hypotheses: up to ``max_hypotheses`` (1024), each from three
    pixel-mode pairs drawn within ``max_generation_attempts`` (6000) tries and
@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from policy.leaves import Modes
+from policy.relocaliser.leaves import Modes
 
 ENERGY_CLAMP = -math.log(1e-6)  # energy of a pixel whose best density is below 1e-6
 

@@ -112,7 +112,7 @@ def pixel_uncertainty(color: np.ndarray, depth: np.ndarray, world_from_cam: np.n
                       forest, examples: LeafExamples, radius_m: float,
                       pixel_step: int) -> tuple[np.ndarray, np.ndarray]:
     """World points (N, 3) float32 of a frame's grid pixels with valid depth and their routing U (N,) uint8."""
-    from policy.features import grid_keypoints
+    from policy.relocaliser.features import grid_keypoints
 
     kp = grid_keypoints(color, depth, intr, pixel_step)
     if len(kp) == 0:

@@ -30,8 +30,8 @@ from aclkit.conventions import NO_ESTIMATE, Intrinsics, pose_error
 from aclkit.exchange import read_posed_folder, read_7scenes_intrinsics
 from aclkit.fileio import FormatError
 from aclkit.scene_format import frame_paths, read_intrinsics
-from policy.forest import DEFAULT_FOREST, Forest
-from policy.relocaliser import Relocaliser, RelocaliserConfig
+from policy.relocaliser.forest import DEFAULT_FOREST, Forest
+from policy.relocaliser.relocaliser import Relocaliser, RelocaliserConfig
 
 log = logging.getLogger("aclkit.policy.relocalise")
 
@@ -199,7 +199,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry point: ``python -m policy.relocalise_tool relocalise --map ...``."""
+    """Stand-alone entry point: ``python -m policy.relocaliser.tool relocalise --map ...``."""
     parser = argparse.ArgumentParser(prog="relocalise")
     add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
