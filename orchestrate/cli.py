@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -157,14 +158,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Exit status of a command whose reader went away (`aclkit scenes | head`): what a Unix tool killed by
+# SIGPIPE reports (128 + 13), so a shell pipeline reads it as the usual early end, with nothing printed.
+EXIT_BROKEN_PIPE = 141
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # inside the try: a reader gone before the exit-time flush is a closed pipe too
+        return code
     except FormatError as e:
         log.error("%s", e)
         return 2
+    except BrokenPipeError:
+        # Python would flush stdout again at exit and print a second BrokenPipeError: point it at /dev/null.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

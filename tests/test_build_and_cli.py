@@ -203,6 +203,17 @@ def test_every_command_has_help():
     assert all(c in top for c in COMMANDS)
 
 
+def test_a_closed_pipe_ends_a_command_quietly():
+    # `aclkit scenes --recipe acl-synthetic | head -1` where head has already left: the first write fails.
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrate.cli", "scenes", "--recipe", "acl-synthetic"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.stderr.close()
+    assert proc.wait(timeout=60) == cli.EXIT_BROKEN_PIPE, err
+    assert err == ""
+
+
 def test_cli_scenes_and_bad_recipe(capsys, tmp_path):
     assert cli.main(["scenes", "--recipe", "mini"]) == 0
     assert "mini-train-00\ttrain\t" in capsys.readouterr().out

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import subprocess
 import zipfile
 from pathlib import Path
@@ -70,6 +72,20 @@ def test_tiny_ppo_run_learns_the_toy_scene_and_resumes(toy, tmp_path):
     assert policy.env_config == tiny_config(toy.root, 3072).env
     assert policy.meta["scenes"] == [toy.root.name]
     assert policy.meta["scene_stages"] == {toy.root.name: None}  # the toy scene has no build manifest
+    assert policy.meta["scene_stage_versions"] == {toy.root.name: None}
+    # Provenance: the code's revision, and the run's start and end over both segments (first run, resume).
+    assert policy.meta["git"] is not None and len(policy.meta["git"]["commit"]) == 40
+    segments = policy.meta["run"]["segments"]
+    assert [(g["start_steps"], g["end_steps"]) for g in segments] == [(0, 1024), (1024, 3072)]
+    assert policy.meta["run"]["started"] == segments[0]["started"] <= segments[0]["finished"]
+    assert segments[0]["finished"] <= segments[1]["started"] <= policy.meta["run"]["finished"]
+    # The training curves ship inside the export: one row per rollout, continuing across the resume.
+    with zipfile.ZipFile(export) as z:
+        rows = list(csv.DictReader(io.StringIO(z.read("curves.csv").decode())))
+    steps = [int(r["timesteps"]) for r in rows]
+    assert steps == sorted(set(steps)) and steps[-1] == 3072 and len(steps) == 3072 // (4 * 128)
+    assert all(r["rollout/success_rate"] != "" for r in rows[1:])
+    assert float(rows[-1]["train/value_loss"]) >= 0.0
     env = ActiveLocalizationEnv([toy.root], config=policy.env_config)
     seeds = np.arange(100, 130)
     rng = np.random.default_rng(0)

@@ -6,10 +6,14 @@ environment, network and PPO settings, every default visible below. A run
 writes to ``<out_dir>/<name>/``::
 
     config.yaml          the resolved configuration (a resumed run must match it)
-    tb/                  TensorBoard logs (rollout/success_rate, rollout/stop_rate, losses, ...)
+    run.json             each training segment (a first run and every resume): start, end, steps, git revision
+    curves.csv           every logged scalar per rollout (timesteps, rollout/success_rate, losses, ...)
+    tb/                  the same scalars as TensorBoard logs
     checkpoints/         full SB3 checkpoints every ``checkpoint_every`` steps (optimizer included)
     final.zip            the full SB3 model at the end
-    policy-<name>.zip    the exported policy: network weights + configuration, no optimizer (small)
+    policy-<name>.zip    the exported policy: network weights, configuration, curves.csv and provenance
+                         (git revision, the run's start and end, steps, training scenes and their stage
+                         versions); no optimizer state (small)
 
 Rerunning the same command resumes from the newest checkpoint until
 ``total_timesteps``. Parallel environments (``n_envs``) each sample their
@@ -25,12 +29,12 @@ evaluation harness uses.
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import glob
 import io
 import json
 import logging
-import math
 import re
 import sys
 import time
@@ -43,6 +47,7 @@ import numpy as np
 
 from aclkit import fileio
 from aclkit.fileio import FormatError
+from aclkit.provenance import git_revision, utc_now
 from aclkit.recipe import REPO_ROOT, from_dict
 from policy.agent.env import EnvConfig
 from policy.agent.network import NetworkConfig
@@ -210,6 +215,7 @@ def make_env_fn(scenes: list[Path], env_config: EnvConfig, rank: int):
 
 def _callbacks(cfg: TrainConfig, run_dir: Path, total: int):
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+    from stable_baselines3.common.logger import KVWriter
     from tqdm import tqdm
 
     class Progress(BaseCallback):
@@ -247,9 +253,67 @@ def _callbacks(cfg: TrainConfig, run_dir: Path, total: int):
                 self.logger.record("rollout/stop_rate", float(w[:, 1].mean()))
                 self.logger.record("rollout/steps_mean", float(w[:, 2].mean()))
 
+    class CurvesCSV(KVWriter):
+        """An SB3 logger output that keeps every dump's scalars as one row of a CSV file, rewritten atomically.
+
+        Columns are the union of the keys logged so far (SB3 adds the train/ losses after the first update),
+        in first-seen order, with ``timesteps`` first. A resumed run starts from a checkpoint, so rows logged
+        after it by the interrupted run are dropped: the file then reads as one run.
+        """
+
+        def __init__(self, path: Path, resumed_at: int):
+            self.path = Path(path)
+            self.rows: list[dict[str, str]] = []
+            if self.path.is_file():
+                with self.path.open(newline="") as f:
+                    self.rows = [r for r in csv.DictReader(f) if int(float(r["timesteps"])) <= resumed_at]
+
+        def write(self, key_values: dict[str, Any], key_excluded: dict[str, Any], step: int = 0) -> None:
+            row = {"timesteps": str(int(step))}
+            for key, value in key_values.items():
+                excluded = key_excluded.get(key) or ()
+                if "csv" in excluded or isinstance(value, (str, bytes)) or not np.isscalar(value):
+                    continue
+                row[key] = repr(float(value))
+            self.rows.append(row)
+            self._save()
+
+        def _save(self) -> None:
+            columns = list(dict.fromkeys(k for r in self.rows for k in r))
+            with fileio.atomic_open(self.path, "w") as f:
+                w = csv.DictWriter(f, fieldnames=columns, lineterminator="\n")
+                w.writeheader()
+                w.writerows(self.rows)
+
+        def close(self) -> None:
+            pass
+
+    class Curves(BaseCallback):
+        """Adds ``curves.csv`` to the run's logger outputs (beside TensorBoard, which SB3 sets up itself)."""
+
+        def _on_training_start(self) -> None:
+            self.model.logger.output_formats.append(CurvesCSV(run_dir / CURVES_FILE, self.model.num_timesteps))
+
+        def _on_step(self) -> bool:
+            return True
+
     every = max(1, cfg.checkpoint_every // cfg.n_envs)  # CheckpointCallback counts vector steps
     ckpt = CheckpointCallback(every, str(run_dir / "checkpoints"), name_prefix="ckpt")
-    return CallbackList([Progress(), EpisodeStats(), ckpt])
+    return CallbackList([Progress(), EpisodeStats(), Curves(), ckpt])
+
+
+CURVES_FILE = "curves.csv"
+RUN_LOG = "run.json"
+
+
+def log_segment(run_dir: Path, started: str, start_steps: int, end_steps: int) -> dict[str, Any]:
+    """Append one training segment (a first run or a resume) to ``run.json``; returns the whole log."""
+    path = run_dir / RUN_LOG
+    record = fileio.read_json(path) if path.is_file() else {"segments": []}
+    record["segments"].append({"started": started, "finished": utc_now(), "start_steps": start_steps,
+                               "end_steps": end_steps, "git": git_revision()})
+    fileio.write_json(path, record)
+    return record
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -330,6 +394,7 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
             model = build_model(cfg, vec, tb_dir)
         start_steps = model.num_timesteps
         remaining = cfg.total_timesteps - start_steps
+        started = utc_now()
         t0 = time.perf_counter()
         if remaining > 0:
             callbacks = _callbacks(cfg, run_dir, cfg.total_timesteps)
@@ -339,10 +404,10 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
                         progress_bar=False)
         seconds = time.perf_counter() - t0
         model.save(run_dir / "final.zip")
+        run_log = log_segment(run_dir, started, int(start_steps), int(model.num_timesteps))
         export = run_dir / f"policy-{cfg.name}.zip"
-        export_policy(model.policy, cfg, export, {"timesteps": int(model.num_timesteps),
-                                                  "scenes": [s.name for s in scenes],
-                                                  "scene_stages": scene_stages(scenes)})
+        export_policy(model.policy, cfg, export, run_provenance(run_log, int(model.num_timesteps), scenes),
+                      curves=run_dir / CURVES_FILE)
     finally:
         vec.close()
     return {"run_dir": str(run_dir), "export": str(export), "timesteps": int(model.num_timesteps),
@@ -361,19 +426,43 @@ def scene_stages(scenes: list[Path]) -> dict[str, list[str] | None]:
     return {s.name: built_stages(s) for s in scenes}
 
 
-def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str, Any] | None = None) -> Path:
-    """Write the policy's weights (no optimizer state) and its configuration as one small zip."""
+def scene_stage_versions(scenes: list[Path]) -> dict[str, dict[str, int] | None]:
+    """The version of each stage each training scene was built with (None: no manifest)."""
+    from aclkit.stages import built_stages
+
+    out: dict[str, dict[str, int] | None] = {}
+    for s in scenes:
+        stages = built_stages(s)
+        recorded = fileio.read_json(s / "manifest.json").get("stage_versions", {}) if stages is not None else {}
+        out[s.name] = None if stages is None else {st: int(recorded.get(st, 1)) for st in stages}
+    return out
+
+
+def run_provenance(run_log: dict[str, Any], timesteps: int, scenes: list[Path]) -> dict[str, Any]:
+    """What an exported policy records of the run that made it."""
+    segments = run_log["segments"]
+    return {"timesteps": timesteps, "git": segments[-1]["git"],
+            "run": {"started": segments[0]["started"], "finished": segments[-1]["finished"], "segments": segments},
+            "scenes": [s.name for s in scenes], "scene_stages": scene_stages(scenes),
+            "scene_stage_versions": scene_stage_versions(scenes)}
+
+
+def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str, Any] | None = None,
+                  curves: Path | None = None) -> Path:
+    """Write the policy's weights (no optimizer state), its configuration, its provenance (``meta``) and its
+    training curves (``curves``, a ``curves.csv``, when given and present) as one small zip."""
     import torch
 
     buf = io.BytesIO()
     torch.save({k: v.detach().cpu() for k, v in sb3_policy.state_dict().items()}, buf)
-    record = {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-              **(meta or {})}
+    record = {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "created": utc_now(), **(meta or {})}
     with fileio.atomic_path(path) as tmp:
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
             z.writestr("meta.json", json.dumps(record, indent=1))
             z.writestr("config.yaml", _yaml_text(config_to_dict(cfg)))
             z.writestr("weights.pt", buf.getvalue())
+            if curves is not None and Path(curves).is_file():
+                z.write(curves, CURVES_FILE)
     return Path(path)
 
 
