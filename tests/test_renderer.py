@@ -155,7 +155,7 @@ def test_mesh_ply_round_trip_is_deterministic(tmp_path):
 
 def test_scene_renderer_prefers_the_lit_mesh_and_falls_back_to_the_albedo_mesh(tmp_path):
     from aclkit.scene_format import SceneLayout
-    from pipeline.vertex_lighting import subdivide_long_edges
+    from pipeline.shading_mesh import subdivide_long_edges
     from policy.scene.renderer import scene_mesh_for_rendering, scene_renderer
 
     layout = SceneLayout(tmp_path / "scene")

@@ -14,6 +14,7 @@ from aclkit.fileio import FormatError
 from aclkit.recipe import ShadeParams, validate_shade
 from aclkit.scene_format import Frame, SceneLayout, write_frame, write_intrinsics
 from aclkit.synthetic import box_room, grid_quad
+from pipeline import area_lights, light_transport, lighting_calibration, shading_mesh, srgb
 from pipeline import vertex_lighting as vl
 from pipeline.mesh_export import AreaEmitter, mitsuba_scene_xml
 from policy.scene.renderer import Open3DRenderer
@@ -23,7 +24,7 @@ ROOM = (3.0, 2.5, 2.5)
 LIGHT = AreaEmitter((1.5, 1.25, 2.479), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), 0.4, 0.4, 20.0)
 TABLE = (0.6, 1.1, 1.0, 1.5, 0.7)  # x0, x1, y0, y1, z of a floating table top (facing up), a shadow caster
 INTR = Intrinsics(160, 120, 120.0, 120.0, 80.0, 60.0)
-TRUE_EXPOSURE = vl.Exposure(direct=0.8, indirect=1.3, specular=0.04)
+TRUE_EXPOSURE = light_transport.Exposure(direct=0.8, indirect=1.3, specular=0.04)
 SEED = 5
 FAST = ShadeParams(indirect_rays=64, penumbra_samples=6)  # test-sized gather; the defaults are for scenes
 
@@ -82,9 +83,9 @@ def scene(tmp_path_factory) -> Path:
     # The observed frames: the same lighting (same seed, so the same samples) at TRUE_EXPOSURE,
     # rendered by an independent ray caster from a mesh of display colours.
     rng = np.random.default_rng([SEED, FAST.seed_stream])
-    lit = vl.light_mesh(v, t, c, [LIGHT], FAST, rng)
+    lit = light_transport.light_mesh(v, t, c, [LIGHT], FAST, rng)
     truth = root.parent / "truth.ply"
-    fileio.write_mesh_ply(truth, lit.vertices, lit.triangles, vl.display_uint8(lit.linear(TRUE_EXPOSURE)))
+    fileio.write_mesh_ply(truth, lit.vertices, lit.triangles, srgb.display_uint8(lit.linear(TRUE_EXPOSURE)))
     stream = layout.stream("seq-test")
     write_intrinsics(stream / "intrinsics.yaml", INTR)
     renderer = Open3DRenderer(truth, INTR)
@@ -103,13 +104,13 @@ def shaded(scene) -> dict:
 
 
 def test_polygon_irradiance_matches_numerical_integration():
-    corners = vl.light_corners(LIGHT)
-    nl = vl.light_normal(LIGHT)
+    corners = area_lights.light_corners(LIGHT)
+    nl = area_lights.light_normal(LIGHT)
     rng = np.random.default_rng(0)
     p = np.column_stack([rng.uniform(0.5, 2.5, 60), rng.uniform(0.3, 2.2, 60), rng.uniform(1.6, 2.45, 60)])
     n = rng.normal(size=(60, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)  # many see the light only partly above their horizon
-    exact = vl.polygon_irradiance(p, n, corners)
+    exact = area_lights.polygon_irradiance(p, n, corners)
     s = (np.arange(300) + 0.5) / 300
     uu, vv = np.meshgrid(s, s)
     q = (np.asarray(LIGHT.center) + (uu.reshape(-1, 1) - 0.5) * 0.4 * np.asarray(LIGHT.u_axis)
@@ -126,10 +127,10 @@ def test_inverse_square_falloff_and_no_false_shadows():
     small = AreaEmitter((0.0, 0.0, 3.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), 0.02, 0.02, 50.0)
     floor = grid_quad(np.array([-5.0, -5.0, -1.0]), np.array([10.0, 0, 0]), np.array([0, 10.0, 0]), 3, 3,
                       lambda p: np.zeros((len(p), 3), np.uint8))
-    caster = vl._Caster(floor[0], floor[1])  # nothing between the light and the points
+    caster = shading_mesh.RayCaster(floor[0], floor[1])  # nothing between the light and the points
     p = np.array([[0, 0, 2.5], [0, 0, 2.0], [0, 0, 1.0]])
     n = np.tile([0.0, 0.0, 1.0], (3, 1))
-    e = vl.direct_irradiance(caster, p, n, [small], ShadeParams(), np.random.default_rng(0))
+    e = light_transport.direct_irradiance(caster, p, n, [small], ShadeParams(), np.random.default_rng(0))
     d = 3.0 - p[:, 2]
     np.testing.assert_allclose(e, small.radiance * 0.02 * 0.02 / d ** 2, rtol=1e-3)
     assert e[0] / e[1] == pytest.approx(4.0, rel=1e-3) and e[0] / e[2] == pytest.approx(16.0, rel=1e-3)
@@ -137,7 +138,7 @@ def test_inverse_square_falloff_and_no_false_shadows():
 
 def test_a_shadowed_point_is_darker():
     v, t, _ = _room_with_light_and_table()
-    caster = vl._Caster(v, t)
+    caster = shading_mesh.RayCaster(v, t)
     x0, x1, y0, y1, _z = TABLE
     cx = 1.5  # the light's nadir; the free point mirrors the shadowed one about it
     under = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
@@ -146,8 +147,8 @@ def test_a_shadowed_point_is_darker():
     edge = np.array([0.94, under[1], 0.0])
     points = np.stack([under, free, edge])
     n = np.tile([0.0, 0.0, 1.0], (3, 1))
-    e = vl.direct_irradiance(caster, points, n, [LIGHT], ShadeParams(), np.random.default_rng(0))
-    unoccluded = vl.polygon_irradiance(points, n, vl.light_corners(LIGHT)) * LIGHT.radiance
+    e = light_transport.direct_irradiance(caster, points, n, [LIGHT], ShadeParams(), np.random.default_rng(0))
+    unoccluded = area_lights.polygon_irradiance(points, n, area_lights.light_corners(LIGHT)) * LIGHT.radiance
     assert e[1] == pytest.approx(unoccluded[1], rel=1e-9)  # nothing in the way: exactly the analytic value
     assert e[0] == 0.0  # the table hides the whole light from the point below it
     assert 0.1 * unoccluded[2] < e[2] < 0.9 * unoccluded[2]
@@ -157,13 +158,13 @@ def test_closed_room_balances_interreflected_energy():
     """In a closed room every reflected watt lands on a wall: the area mean of each bounce is rho times the last."""
     rho_srgb = 188  # linear albedo ~0.503
     v, t, c = _inward_box(ROOM, 0.1, lambda p: np.full((len(p), 3), rho_srgb, np.uint8))
-    rho = float(vl.srgb_to_linear(rho_srgb / 255.0))
-    _, area = vl.face_normals(v.astype(np.float64), t)
+    rho = float(srgb.srgb_to_linear(rho_srgb / 255.0))
+    _, area = shading_mesh.face_normals(v.astype(np.float64), t)
     vertex_area = np.bincount(t.ravel(), weights=np.repeat(area / 3, 3), minlength=len(v))
     means = {}
     for bounces in (1, 4):
         settings = ShadeParams(bounces=bounces, indirect_rays=144, max_edge_m=0.2)
-        lit = vl.light_mesh(v, t, c, [LIGHT], settings, np.random.default_rng(1))
+        lit = light_transport.light_mesh(v, t, c, [LIGHT], settings, np.random.default_rng(1))
         weights = vertex_area  # no vertex is split at max_edge 0.2 > 0.1 spacing * sqrt(2)
         assert len(lit.vertices) == len(v)
         means[bounces] = (np.average(lit.e_direct, weights=weights),
@@ -182,12 +183,12 @@ def test_closed_room_balances_interreflected_energy():
 
 def test_subdivision_is_conforming_and_interpolates_attributes():
     v, t, _ = _inward_box((2.0, 1.5, 1.2), 0.5, None)
-    v2, t2, attr = vl.subdivide_long_edges(v, t, v[:, :1] * 2.0 + 1.0, 0.1)
+    v2, t2, attr = shading_mesh.subdivide_long_edges(v, t, v[:, :1] * 2.0 + 1.0, 0.1)
     edges = np.concatenate([t2[:, [0, 1]], t2[:, [1, 2]], t2[:, [2, 0]]])
     length = np.linalg.norm(v2[edges[:, 0]] - v2[edges[:, 1]], axis=1)
     assert length.max() <= 0.1 + 1e-9
-    n0, a0 = vl.face_normals(v.astype(np.float64), t)
-    n2, a2 = vl.face_normals(v2, t2)
+    n0, a0 = shading_mesh.face_normals(v.astype(np.float64), t)
+    n2, a2 = shading_mesh.face_normals(v2, t2)
     assert a2.sum() == pytest.approx(a0.sum(), rel=1e-9)
     for axis in np.eye(3).tolist() + (-np.eye(3)).tolist():  # the winding (facing) of every part survives
         assert a2[(n2 @ axis) > 0.999].sum() == pytest.approx(a0[(n0 @ axis) > 0.999].sum(), rel=1e-9)
@@ -204,15 +205,15 @@ def test_area_lights_round_trip_through_the_mitsuba_description(tmp_path):
     window = AreaEmitter((0.002, 1.0, 1.5), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), 0.8, 0.6, 3.0)
     path = tmp_path / "scene.xml"
     fileio.write_text(path, mitsuba_scene_xml("scene.ply", [LIGHT, window]))
-    back = vl.read_area_lights(path)
+    back = area_lights.read_area_lights(path)
     assert len(back) == 2
     for a, b in zip(back, [LIGHT, window]):
-        np.testing.assert_allclose(vl.light_corners(a), vl.light_corners(b), atol=1e-12)
-        np.testing.assert_allclose(vl.light_normal(a), vl.light_normal(b), atol=1e-12)
+        np.testing.assert_allclose(area_lights.light_corners(a), area_lights.light_corners(b), atol=1e-12)
+        np.testing.assert_allclose(area_lights.light_normal(a), area_lights.light_normal(b), atol=1e-12)
         assert a.radiance == b.radiance
     fileio.write_text(path, '<scene version="3.0.0"><shape type="sphere"><emitter type="area"/></shape></scene>')
     with pytest.raises(FormatError, match="scene.xml.*rectangle"):
-        vl.read_area_lights(path)
+        area_lights.read_area_lights(path)
 
 
 # ------------------------------------------------------------- calibration
@@ -221,13 +222,13 @@ def test_area_lights_round_trip_through_the_mitsuba_description(tmp_path):
 def test_fit_exposure_recovers_known_factors_despite_outliers():
     rng = np.random.default_rng(3)
     n = 4000
-    rho = vl.srgb_to_linear(rng.uniform(0.05, 0.95, (n, 3)))
+    rho = srgb.srgb_to_linear(rng.uniform(0.05, 0.95, (n, 3)))
     e_d, e_i = rng.uniform(0, 2.0, n), rng.uniform(0.1, 0.8, (n, 3))
-    truth = vl.Exposure(1.1, 0.7, 0.03)
-    samples = vl.Samples(rho, e_d, e_i, np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, int))
+    truth = light_transport.Exposure(1.1, 0.7, 0.03)
+    samples = lighting_calibration.Samples(rho, e_d, e_i, np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, int))
     samples.observed = samples.predict(truth) + rng.normal(0, 1 / 255, (n, 3))
     samples.observed[:200] = 1.0  # specular highlights
-    fit = vl.fit_exposure(samples)
+    fit = lighting_calibration.fit_exposure(samples)
     assert fit.direct == pytest.approx(1.1, rel=0.02)
     assert fit.indirect == pytest.approx(0.7, rel=0.05)
     assert fit.specular == pytest.approx(0.03, abs=0.005)
@@ -254,8 +255,8 @@ def test_lit_mesh_shows_light_shadow_and_the_lights_themselves(scene, shaded):
     under = floor & rows & (v[:, 0] > x0 + 0.1) & (v[:, 0] < x1 - 0.1)
     mirrored = floor & rows & (v[:, 0] > 3.0 - x1 + 0.1) & (v[:, 0] < 3.0 - x0 - 0.1)  # the same, about x = 1.5
     # The irradiance the colours carry, free of the (banded) albedo: radiance / (rho + specular).
-    rho = vl.srgb_to_linear(_two_tone(v.astype(np.float64)) / 255.0)
-    lit = vl.srgb_to_linear(c / 255.0) / (rho + shaded["exposure"]["specular"])
+    rho = srgb.srgb_to_linear(_two_tone(v.astype(np.float64)) / 255.0)
+    lit = srgb.srgb_to_linear(c / 255.0) / (rho + shaded["exposure"]["specular"])
     assert np.median(lit[under]) < 0.5 * np.median(lit[mirrored])  # the table's shadow
     fitting = np.abs(v[:, 2] - (LIGHT.center[2] + 0.001)) < 1e-6
     assert (c[fitting] == 255).all()  # the camera sees the light's radiance (clipped to white)
