@@ -9,6 +9,9 @@ Modules:
 * ``markov``: Markov localisation and active Markov localisation on a discrete (x, y, yaw) belief;
 * ``learned``: an exported PPO policy (``policy.agent.train.load_policy``) as a method; ``methods``: every method by name;
 * ``protocol``: seeded, parallel, resumable runs over the stored test starts;
-* ``variants``: the sparse-basis-stream variants of scenes; ``report``: HTML, Markdown, JSON and CSV;
+* ``variants``: the sparse-basis-stream variants of scenes;
+* ``report``: writes the report (HTML, Markdown, JSON and CSV) from ``report_results`` (the results folder
+  loaded), ``report_metrics`` (its numbers and paired differences), ``report_tables``, ``report_findings``
+  (its sentences: the gap to the paper, diagnostics, cost) and ``report_plots`` (matplotlib figures);
 * ``cli``: ``make eval`` / ``aclkit eval``; ``oracle_scene``: a rule-made scene for the harness's own tests.
 """

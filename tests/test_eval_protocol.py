@@ -277,7 +277,7 @@ def test_bad_inputs_are_named(dataset, tmp_path):
 
 def test_cli_writes_the_report_and_metrics(dataset, tmp_path):
     from eval.cli import main
-    from eval.report import load_results
+    from eval.report_results import load_results
 
     out = tmp_path / "report"
     rc = main(["--data", str(dataset), "--methods", "no-movement,scene-descent,turn-around", "--out", str(out),

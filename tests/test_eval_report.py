@@ -77,7 +77,7 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
 
 
 def test_the_learned_policy_is_ranked_only_against_baselines_in_the_report():
-    from eval.report import gap_lines
+    from eval.report_findings import gap_lines
 
     def row(method, acc):
         return {"method": method, "stream": "dense", "accuracy": acc, "coarse_accuracy": acc, "episodes": 100,
@@ -94,7 +94,7 @@ def test_the_learned_policy_is_ranked_only_against_baselines_in_the_report():
 
 def test_false_stops_are_split_by_how_wrong_the_estimate_is():
     from eval.episodes import Episode, StepRecord
-    from eval.report import false_stop_kinds
+    from eval.report_metrics import false_stop_kinds
 
     def episode(end, cm, deg):
         ok = cm < 5 and deg < 5
@@ -112,7 +112,7 @@ def test_false_stops_are_split_by_how_wrong_the_estimate_is():
 
 def test_wall_pushing_counts_blocked_actions_and_wall_loops():
     from eval.episodes import Episode, StepRecord
-    from eval.report import WALL_LOOP_STEPS, wall_pushing
+    from eval.report_metrics import WALL_LOOP_STEPS, wall_pushing
 
     def episode(blocked: list[bool], end: str):
         steps = [StepRecord(step=i, pose=(0.0, 0.0, 0.0), estimate=None, error_deg=float("inf"),
@@ -132,7 +132,7 @@ def test_wall_pushing_counts_blocked_actions_and_wall_loops():
 
 def test_paired_difference_resamples_the_common_starts_together():
     from eval.episodes import Episode, StepRecord, paired_difference
-    from eval.report import gap_lines
+    from eval.report_findings import gap_lines
 
     def episode(method, scene, start, ok):
         step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=0.0,
@@ -165,7 +165,7 @@ def test_paired_difference_resamples_the_common_starts_together():
 def test_cost_adds_up_over_the_episodes_and_the_runs_that_made_them(tmp_path):
     from aclkit import fileio
     from eval.cli import run_history
-    from eval.report import cost_lines
+    from eval.report_findings import cost_lines
 
     def row(method, cpu, wall, n=100):
         return {"stream": "dense", "method": method, "episodes": n, "cpu_s_per_episode": cpu, "wall_s_per_episode": wall}
@@ -194,7 +194,9 @@ def test_cost_adds_up_over_the_episodes_and_the_runs_that_made_them(tmp_path):
 def test_dense_vs_sparse_compares_the_same_starts():
     """Sparse variants exist for a few scenes: the dense rows beside them must be over those starts only."""
     from eval.episodes import Episode, StepRecord
-    from eval.report import Results, compute_metrics, main_tables
+    from eval.report_metrics import compute_metrics
+    from eval.report_results import Results
+    from eval.report_tables import main_tables
 
     def episode(scene, start, ok):
         step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=0.0,

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 from aclkit import fileio
-from aclkit import qa
+from aclkit import qa, qa_verdict
 from aclkit.conventions import BLENDER_FROM_OPENCV
 from aclkit.exchange import import_7scenes
 from aclkit.fileio import FormatError
@@ -194,11 +194,11 @@ def test_a_frame_that_triangulates_nothing_fails_only_if_sfm_cannot_vouch_for_it
     r = copy.deepcopy(_qa(workspace, "true"))
     f = r.frames[3]
     f.triangulated_fraction = 0.0
-    assert qa.judge(r) == [] and len(qa.advise(r)) == 1 and f.name in qa.advise(r)[0]
+    assert qa_verdict.judge(r) == [] and len(qa_verdict.advise(r)) == 1 and f.name in qa_verdict.advise(r)[0]
     f.registered, f.position_error_cm, f.rotation_error_deg = False, None, None
-    reasons = qa.judge(r)
+    reasons = qa_verdict.judge(r)
     assert len(reasons) == 1 and "not in the SfM model" in reasons[0] and f.name in reasons[0]
-    assert qa.advise(r) == []
+    assert qa_verdict.advise(r) == []
 
 
 def test_poses_in_other_units_than_depth_fail_on_the_depth_ratio(workspace):
