@@ -25,7 +25,7 @@ from policy.fixtures.oracle_scene import oracle_lattice
 def live_scene(tmp_path_factory):
     from policy.fixtures.synthetic_scene import SyntheticRoom, write_synthetic_scene
     from policy.scene_uncertainty.test_starts import select_test_starts
-    from policy.scene_uncertainty.stage import fill_camera_driven
+    from policy.scene_uncertainty.camera_driven import fill_camera_driven
 
     root = tmp_path_factory.mktemp("live") / "synthetic-test-00"
     layout = write_synthetic_scene(root, SyntheticRoom(scan_spacing_m=1.5, scan_headings=6))

@@ -22,11 +22,6 @@ ALLOWED = {
 # Modules allowed past LONG_MODULE lines, each one concept that cutting would scatter.
 LONG_MODULE = 660
 ONE_CONCEPT: dict[str, str] = {
-    "aclkit/qa.py": "to be cut",
-    "eval/report.py": "to be cut",
-    "pipeline/vertex_lighting.py": "to be cut",
-    "policy/camera_uncertainty/analysis.py": "to be cut",
-    "policy/scene_uncertainty/stage.py": "to be cut",
 }
 
 

@@ -25,8 +25,11 @@ from aclkit.fileio import FormatError
 from aclkit.recipe import UncertaintyParams, load_recipe, to_dict
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, write_traversable_map
 from policy.scene_uncertainty import stage as um
+from policy.scene_uncertainty.camera_driven import fill_camera_driven, lattice_nodes
 from policy.fixtures.synthetic_scene import SyntheticRoom
+from policy.scene_uncertainty.reuse import PART_STARTS
 from policy.scene_uncertainty.test_starts import select_test_starts
+from policy.scene_uncertainty.workers import SceneWorker, WorkerPool
 from policy.scene_uncertainty.world_driven import LeafExamples, routing_misses
 
 SPLIT_X = SyntheticRoom().split_x
@@ -115,7 +118,7 @@ def test_test_starts_obey_the_distance_rule_and_are_deterministic(built, scene):
     assert 0.0 < built["test_starts"]["qualifying_fraction"] <= 1.0
     again = select_test_starts(u, tmap, SMALL.test_starts, SMALL.test_start_min_distance_m,
                                SMALL.test_start_max_uncertainty,
-                               np.random.default_rng([SEED, SMALL.seed_stream, um.PART_STARTS]))
+                               np.random.default_rng([SEED, SMALL.seed_stream, PART_STARTS]))
     assert [(round(p.x, 6), round(p.y, 6), round(p.yaw, 6)) for p in again.poses] == \
            [(round(p.x, 6), round(p.y, 6), round(p.yaw, 6)) for p in starts]
 
@@ -130,8 +133,8 @@ def test_rerun_reuses_finished_results_without_localising(built, scene, monkeypa
         assert not tasks, "a rerun must not render or localise anything"
         return []
 
-    monkeypatch.setattr(um.SceneWorker, "__init__", no_worker)
-    monkeypatch.setattr(um.WorkerPool, "run", no_work)
+    monkeypatch.setattr(SceneWorker, "__init__", no_worker)
+    monkeypatch.setattr(WorkerPool, "run", no_work)
     recipe = dataclasses.replace(load_recipe("mini"), uncertainty=SMALL)
     recipe_file = tmp_path / "recipe.yaml"
     fileio.write_yaml(recipe_file, to_dict(recipe))
@@ -167,19 +170,19 @@ def test_interrupted_world_driven_part_resumes_and_matches(scene, monkeypatch, t
         return real_task(task)
 
     monkeypatch.setattr(um, "_wd_task", dying)
-    pool = um.WorkerPool(layout.root, intr, 1)
+    pool = WorkerPool(layout.root, intr, 1)
     with pytest.raises(KeyboardInterrupt):
         um.compute_world_driven(layout, params, SEED, intr, pool)
     pool.close()
     assert len(list(layout.uncertainty.glob(".wd-*-0000.npz"))) == 1  # the first work item was kept
     calls.clear()
     monkeypatch.setattr(um, "_wd_task", lambda t: (calls.append(t), real_task(t))[1])
-    pool = um.WorkerPool(layout.root, intr, 1)
+    pool = WorkerPool(layout.root, intr, 1)
     resumed, info, reused = um.compute_world_driven(layout, params, SEED, intr, pool)
     pool.close()
     assert not reused and len(calls) == 2  # only the two unfinished work items were redone
     clean_layout = SceneLayout(copies[1])
-    pool = um.WorkerPool(clean_layout.root, intr, 1)
+    pool = WorkerPool(clean_layout.root, intr, 1)
     clean, _, _ = um.compute_world_driven(clean_layout, params, SEED, intr, pool)
     pool.close()
     np.testing.assert_array_equal(resumed, clean)
@@ -215,12 +218,12 @@ def test_lattice_nodes_cover_every_traversable_cell():
     free[5:35, 50:75] = True
     free[19:22, 30:50] = True
     tmap = TraversableMap(free, 0.05, (0.0, 0.0))
-    nodes = um.lattice_nodes(tmap, 0.5)
+    nodes = lattice_nodes(tmap, 0.5)
     assert np.all(tmap.is_free(nodes))
     cells = tmap.cell_to_world(np.argwhere(free))
     d = np.sqrt(((cells[:, None, :] - nodes[None, :, :]) ** 2).sum(-1)).min(axis=1)
     assert d.max() <= 0.5
-    u = um.fill_camera_driven(tmap, nodes, np.linspace(0, 1, len(nodes)))
+    u = fill_camera_driven(tmap, nodes, np.linspace(0, 1, len(nodes)))
     assert np.all(u[~free] == -1) and np.all((u[free] >= 0) & (u[free] <= 1))
 
 
@@ -382,8 +385,6 @@ def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch
 def test_worker_reads_world_driven_points_through_the_guarded_reader(tmp_path):
     """A lattice worker's U_wd points come from the format's reader: a damaged file is a FormatError
     that names it, not a raw numpy error inside a spawned worker."""
-    from policy.scene_uncertainty.stage import SceneWorker
-
     worker = SceneWorker.__new__(SceneWorker)  # only the U_wd part: no renderer or relocaliser needed
     worker.scene_dir, worker._wd = tmp_path, None
     wd = uf.world_driven_path(tmp_path)
