@@ -17,12 +17,35 @@ Backends:
 * a Ray address (``ray_address`` or the ``RAY_ADDRESS`` environment
   variable; "local" starts a private single-machine Ray): one Ray task per
   item, retried by Ray itself (``max_retries``) when its worker dies.
+
+Where Ray listens. Ray on Linux binds its gRPC servers (GCS, the raylet's
+node and object managers, every worker's and the driver's core-worker
+server) on all interfaces and its runtime-env agent on the machine's network
+address, and advertises that address; it rewrites a node IP of 127.0.0.1 / localhost / ::1 (in
+``ray.init(_node_ip_address=...)`` and ``ray start --node-ip-address``) to
+it. Only its single-machine mode, the default on macOS and Windows and chosen
+on Linux with ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, keeps 127.0.0.1: every
+process then binds 127.0.0.1 only (measured with Ray 2.60; such a head
+accepts no other machine). So:
+
+* "local" starts Ray in that mode with ``_node_ip_address="127.0.0.1"`` and
+  ``address="local"`` (a bare ``ray.init()`` would instead join a cluster named
+  by ``RAY_ADDRESS`` or the last ``ray start`` on the machine), and refuses to
+  run if Ray reports any other node address;
+* an address on loopback (``127.0.0.1:port``, ``localhost:port``) is
+  connected to in that mode, so the driver dials 127.0.0.1 rather than the
+  machine's address. A head for that is started with
+  ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 ray start --head --node-ip-address=127.0.0.1``;
+  a head started plainly should still take the connection (its GCS listens
+  on loopback too; from Ray's code, not measured here);
+* any other address is used as given.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+from contextlib import contextmanager
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -89,15 +112,67 @@ def _run_pool(fn, items, config: ExecutorConfig, bar: dict) -> list[Any]:
     return [results[i] for i in range(len(items))]
 
 
+# Ray's switch for its single-machine mode (ray._private.ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR): "0" makes
+# the node address 127.0.0.1, and every Ray process then binds 127.0.0.1 only.
+RAY_SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+LOOPBACK = "127.0.0.1"
+
+
+def _is_loopback_host(address: str) -> bool:
+    host = address.rsplit(":", 1)[0] if address.count(":") == 1 or address.startswith("[") else address
+    return host.strip("[]").lower() in ("127.0.0.1", "localhost", "::1")
+
+
+@contextmanager
+def _ray_on_loopback():
+    """Ray's single-machine mode while a driver starts or connects (see the module docstring).
+
+    Ray reads the switch when it is first imported, so the module constant is set too; the processes
+    ``ray.init`` starts inherit the environment variable. Both are restored afterwards, so that a later
+    connection of this process to a real cluster advertises the machine's address again (once connected,
+    Ray takes the driver's address from the node it joined, not from the switch).
+    """
+    from ray._private import ray_constants
+
+    saved_env, saved_flag = os.environ.get(RAY_SINGLE_MACHINE_ENV), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[RAY_SINGLE_MACHINE_ENV] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+        if saved_env is None:
+            os.environ.pop(RAY_SINGLE_MACHINE_ENV, None)
+        else:
+            os.environ[RAY_SINGLE_MACHINE_ENV] = saved_env
+
+
+def _init_ray(address: str, config: ExecutorConfig) -> None:
+    import ray
+
+    if address == "local":
+        with _ray_on_loopback():
+            ray.init(address="local", _node_ip_address=LOOPBACK, num_cpus=max(1, config.workers),
+                     include_dashboard=False, log_to_driver=False)
+        node_ip = ray.util.get_node_ip_address()
+        if node_ip != LOOPBACK:
+            ray.shutdown()
+            raise RuntimeError(f"--ray-address local: Ray put its private cluster on {node_ip}, not {LOOPBACK}; "
+                               f"refusing to run on a non-loopback address (has {RAY_SINGLE_MACHINE_ENV} stopped "
+                               "working in this Ray version?)")
+    elif _is_loopback_host(address):
+        with _ray_on_loopback():
+            ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+
+
 def _run_ray(fn, items, config: ExecutorConfig, address: str, bar: dict) -> list[Any]:
     import ray
 
     started = not ray.is_initialized()
     if started:
-        if address == "local":
-            ray.init(num_cpus=max(1, config.workers), include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
+        _init_ray(address, config)
     try:
         remote = ray.remote(num_cpus=config.cpus_per_task, max_retries=config.retries, retry_exceptions=False)(fn)
         refs = [remote.remote(item) for item in items]

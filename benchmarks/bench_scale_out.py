@@ -4,7 +4,9 @@ Stages scene + scan (Blender scene build in a subprocess, then the scan plan):
 the per-scene work that dominates a dataset build and parallelises across
 scenes. The ratios say what spreading scenes buys on this machine; on a
 2-core machine each Blender build already uses both cores part of the time,
-so the ideal is below 2x.
+so the ideal is below 2x. The Ray run is ``--ray-address local``, which the
+executor starts in Ray's single-machine mode: every Ray process listens on
+127.0.0.1 only (see ``aclkit/executor.py``).
 """
 
 from __future__ import annotations
@@ -55,5 +57,6 @@ def run() -> dict:
             "speedup_pool": {"value": round(serial / pool, 2), "unit": "x"},
             "speedup_ray": {"value": round(serial / ray_s, 2), "unit": "x"},
         },
-        "settings": {"scenes": 4, "stages": list(STAGES), "ray": "local single-machine (includes Ray start-up)"},
+        "settings": {"scenes": 4, "stages": list(STAGES),
+                     "ray": "local single-machine, bound to 127.0.0.1 only (includes Ray start-up)"},
     }

@@ -4,12 +4,14 @@ The same tiny recipe is built serially and on Ray; scene files must be
 identical (checksums), apart from the .blend, which Blender does not write
 byte-identically (its mesh, map and scan outputs are). The same evaluation
 run serially and on Ray, with one of its workers killed, must give the same
-episodes.
+episodes. Every Ray process, of the head and of ``--ray-address local``,
+listens on loopback only (read from the kernel's socket tables).
 """
 
 from __future__ import annotations
 
 import errno
+import ipaddress
 import os
 import shutil
 import signal
@@ -25,7 +27,7 @@ import pytest
 from aclkit import stages
 from aclkit import fileio
 from orchestrate import build
-from aclkit.executor import ExecutorConfig, run_tasks
+from aclkit.executor import RAY_SINGLE_MACHINE_ENV, ExecutorConfig, run_tasks
 from aclkit.recipe import recipe_path
 from aclkit.scene_format import is_complete, read_build_failure
 
@@ -72,20 +74,147 @@ def ray_temp(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def ray_head(ray_temp):
-    """A Ray head on loopback, started the way a user starts a cluster's head node."""
+    """A Ray head on loopback, started the way a user starts a cluster's head node.
+
+    Ray rewrites ``--node-ip-address=127.0.0.1`` to the machine's network address, and binds all interfaces,
+    unless its single-machine mode is on (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``): then every process of the
+    head binds 127.0.0.1 only. The executor connects to a loopback address in the same mode.
+    """
     port = _free_port()
     # One authentication mode for head and client: a local ray.init() (e.g. the scale-out benchmark) leaves a
     # token in ~/.ray that a later `ray start` picks up while this process' client would not send it.
     auth = pytest.MonkeyPatch()
     auth.setenv("RAY_AUTH_MODE", "disabled")
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", RAY_SINGLE_MACHINE_ENV: "0"}
     ray_cli = Path(sys.executable).with_name("ray")
-    subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
-                    "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_temp}", "--disable-usage-stats"],
-                   check=True, capture_output=True, env=env, timeout=120)
-    yield f"127.0.0.1:{port}"
-    subprocess.run([str(ray_cli), "stop", "--force"], capture_output=True, env=env, timeout=120)
-    auth.undo()
+    address = f"127.0.0.1:{port}"
+    try:
+        # The client server's own port too: its default, 10001, is taken by any other head on the machine.
+        subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1",
+                        f"--ray-client-server-port={_free_port()}", "--num-cpus=2", "--include-dashboard=false",
+                        f"--temp-dir={ray_temp}", "--disable-usage-stats"],
+                       check=True, capture_output=True, env=env, timeout=120)
+        yield address
+    finally:
+        _stop_ray_head(ray_temp, address)  # not `ray stop`: that kills every Ray on the machine, a user's too
+        auth.undo()
+
+
+def _ray_head_pids(ray_temp: Path, address: str) -> set[int]:
+    """The processes of the head started with ``ray_temp`` and GCS ``address``: those with either on their command
+    line (GCS, raylet, monitors, the client server), and their descendants (agents, workers). Not this process."""
+    parents, marked = {}, set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace")
+            parents[int(proc.name)] = _parent(int(proc.name))
+        except (OSError, ValueError, IndexError):
+            continue
+        if str(ray_temp) in cmdline or f"{address} " in cmdline or cmdline.endswith(address):
+            marked.add(int(proc.name))
+    marked.discard(os.getpid())
+    pids, grew = set(marked), True
+    while grew:
+        more = {pid for pid, ppid in parents.items() if ppid in pids and pid not in pids and pid != os.getpid()}
+        pids |= more
+        grew = bool(more)
+    return pids
+
+
+def _stop_ray_head(ray_temp: Path, address: str) -> None:
+    """SIGKILL (what ``ray stop --force`` sends) the head's own processes, by id."""
+    for _ in range(3):  # a raylet may start a worker while its siblings die
+        pids = _ray_head_pids(ray_temp, address)
+        if not pids:
+            return
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        time.sleep(0.5)
+
+
+def _socket_inodes(pid: int) -> set[int]:
+    inodes = set()
+    try:
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            try:
+                link = os.readlink(fd)
+            except OSError:
+                continue
+            if link.startswith("socket:["):
+                inodes.add(int(link[8:-1]))
+    except OSError:
+        pass
+    return inodes
+
+
+def _hex_address(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
+    """An address of /proc/net/{tcp,udp}[6]: 32-bit words, each in the machine's byte order."""
+    raw = bytes.fromhex(text)
+    if sys.byteorder == "little":
+        raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+    return ipaddress.ip_address(raw)
+
+
+def listening_sockets(pids: set[int]) -> list[tuple[int, str, str, str]]:
+    """``(pid, name, "tcp"|"udp", "address:port")`` for every listening TCP socket and bound, unconnected UDP socket
+    that one of ``pids`` holds, from /proc/net/{tcp,tcp6,udp,udp6} (this network namespace, which Ray's processes
+    share). ``name``: the process' title (Ray retitles its workers ``ray::<task>``), read now, while it lives."""
+    owner = {inode: pid for pid in pids for inode in _socket_inodes(pid)}
+    found = []
+    for table in ("tcp", "tcp6", "udp", "udp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            local, remote, state, inode = fields[1], fields[2], fields[3], int(fields[9])
+            if inode not in owner:
+                continue
+            if table.startswith("tcp") and state != "0A":  # TCP_LISTEN
+                continue
+            if table.startswith("udp") and int(remote.split(":")[1], 16) != 0:  # connected: talks to one peer only
+                continue
+            host, port = local.split(":")
+            ip = _hex_address(host)
+            mapped = getattr(ip, "ipv4_mapped", None)  # gRPC binds 127.0.0.1 as ::ffff:127.0.0.1
+            found.append((owner[inode], table[:3], f"::ffff:{mapped}:{int(port, 16)}" if mapped else f"{ip}:{int(port, 16)}"))
+    names = _process_names({pid for pid, _, _ in found})
+    return sorted((pid, names[pid], proto, addr) for pid, proto, addr in found)
+
+
+def _on_loopback(address: str) -> bool:
+    ip = ipaddress.ip_address(address.rsplit(":", 1)[0])
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or bool(mapped and mapped.is_loopback)
+
+
+def _process_names(pids) -> dict[int, str]:
+    names = {}
+    for pid in pids:
+        try:
+            argv0 = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode("utf-8", "replace")
+            names[pid] = Path(argv0).name if argv0.startswith("/") else argv0
+        except OSError:
+            names[pid] = "?"
+    return names
+
+
+def _descendants(root: int) -> set[int]:
+    parents = {}
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                parents[int(proc.name)] = _parent(int(proc.name))
+            except (OSError, ValueError, IndexError):
+                continue
+    pids, grew = {root}, True
+    while grew:
+        more = {pid for pid, ppid in parents.items() if ppid in pids and pid not in pids}
+        pids |= more
+        grew = bool(more)
+    return pids
 
 
 def _parent(pid: int) -> int:
@@ -128,6 +257,59 @@ def _kill_first_scene_worker(stop: threading.Event, killed: list[int], marker: P
             except (OSError, ValueError):
                 continue
         time.sleep(0.2)
+
+
+def test_ray_local_listens_on_loopback_only(tmp_path, monkeypatch):
+    """``--ray-address local``: while its one task runs, no process of the private cluster (all are descendants of
+    this driver) nor the driver itself listens on anything but loopback."""
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")  # no token left in ~/.ray for a later `ray start`
+    monkeypatch.delenv(RAY_SINGLE_MACHINE_ENV, raising=False)  # the executor alone must choose loopback
+    running, release = tmp_path / "running", tmp_path / "release"
+
+    def hold(item: int) -> int:  # a closure: Ray pickles it by value, so the workers need not import this file
+        Path(running).write_text(str(os.getpid()))
+        deadline = time.monotonic() + 120
+        while not Path(release).exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return os.getpid()
+
+    result: list = []
+    task = threading.Thread(target=lambda: result.append(run_tasks(hold, [0], ExecutorConfig(
+        workers=1, ray_address="local"), progress=False)), daemon=True)
+    task.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not running.exists() and task.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert running.exists(), "the local Ray never ran its task"
+        sockets = listening_sockets(_descendants(os.getpid()))
+    finally:
+        release.write_text("go")
+        task.join(timeout=120)
+    assert result and result[0] == [int(running.read_text())] and result[0][0] != os.getpid()
+    assert {"gcs_server", "raylet", "ray::hold"} <= {name for _, name, _, _ in sockets}, sockets
+    assert all(_on_loopback(addr) for _, _, _, addr in sockets), sockets
+    assert RAY_SINGLE_MACHINE_ENV not in os.environ, "the single-machine switch leaked out of the executor"
+
+
+def test_ray_local_refuses_to_run_off_loopback(monkeypatch):
+    """Should a Ray version stop honouring the single-machine switch, ``local`` stops rather than serve the network."""
+    import ray
+    from ray._private import ray_constants
+
+    seen = {}
+
+    def init(**kwargs):
+        seen.update(kwargs, env=os.environ.get(RAY_SINGLE_MACHINE_ENV), flag=ray_constants.ENABLE_RAY_CLUSTER)
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "shutdown", lambda: seen.setdefault("shut", True))
+    monkeypatch.setattr(ray.util, "get_node_ip_address", lambda: "192.0.2.2")
+    with pytest.raises(RuntimeError, match="refusing to run on a non-loopback address"):
+        run_tasks(abs, [1], ExecutorConfig(ray_address="local"), progress=False)
+    assert seen["address"] == "local" and seen["_node_ip_address"] == "127.0.0.1"
+    assert seen["env"] == "0" and seen["flag"] is False and seen["shut"]
 
 
 def test_ray_build_survives_a_killed_worker_and_matches_the_serial_build(tmp_path, serial, ray_head):
@@ -201,6 +383,18 @@ def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_
     assert facts["ray_address"] == ray_head and facts["episodes_run"] == 2 * 6
     assert on_ray == serial
     assert not list((tmp_path / "ray" / ".parts").rglob("*.jsonl")), "part files are merged and removed"
+
+
+def test_the_ray_head_and_its_client_listen_on_loopback_only(ray_head, ray_temp):
+    """After the Ray tests above (workers and agents have all been up): every listening socket of the head's
+    processes is on loopback. Its clients, those tests, could only have reached it on 127.0.0.1."""
+    import ray
+
+    sockets = listening_sockets(_ray_head_pids(ray_temp, ray_head))
+    assert f"::ffff:{ray_head}" in {addr for _, name, _, addr in sockets if name == "gcs_server"}, sockets
+    assert "raylet" in {name for _, name, _, _ in sockets}, sockets
+    assert all(_on_loopback(addr) for _, _, _, addr in sockets), sockets
+    assert not ray.is_initialized()
 
 
 def _die_once(marker: str, item: int) -> int:
