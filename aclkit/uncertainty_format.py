@@ -11,6 +11,7 @@ Files::
                                     lattice node x heading (``PoseLattice``)
     uncertainty/camera_driven.npy   (H, W) float32 U_cd on the grid of maps/traversable.yaml, -1 off the map
     uncertainty/world_driven.npy    (P, 4) float32 x, y, z (world, metres), U_wd
+    uncertainty/info.json           the stage's settings, statistics and timings (``read_start_distance``)
     test_starts.txt                 '#' comment lines, then one "x y yaw" (m, m, rad) per line
 
 Every reader validates shape, dtype and value ranges and raises ``FormatError``
@@ -41,6 +42,7 @@ READABLE_LATTICE_VERSIONS = (1, 2)
 LATTICE_FILE = "lattice.npz"
 CAMERA_DRIVEN_FILE = "camera_driven.npy"
 WORLD_DRIVEN_FILE = "world_driven.npy"
+INFO_FILE = "info.json"
 OFF_MAP = -1.0  # U_cd of a cell where the agent cannot be
 MAX_HYPOTHESES = 4  # the relocaliser returns at most this many, best first
 CU_NONE = 100.0  # camera uncertainty (deg and cm) of a missing estimate or a failed ICP
@@ -396,3 +398,34 @@ def read_test_starts(scene_dir: Path | str) -> list[PlanarPose]:
     if not poses:
         raise FormatError(path, "no poses")
     return poses
+
+
+@dataclass(frozen=True)
+class StartDistance:
+    """How far the test starts had to be from every well-localised cell: the rule asks ``requested_m``
+    (1 m); a scene easy almost everywhere relaxes it to ``used_m``."""
+
+    requested_m: float
+    used_m: float
+
+    @property
+    def relaxed(self) -> bool:
+        return self.used_m < self.requested_m
+
+
+def read_start_distance(scene_dir: Path | str) -> StartDistance | None:
+    """The test starts' distance rule as the uncertainty stage recorded it; None for a scene whose
+    ``uncertainty/info.json`` predates the record (or has none)."""
+    path = uncertainty_dir(scene_dir) / INFO_FILE
+    if not path.is_file():
+        return None
+    starts = fileio.read_json(path).get("test_starts", {})
+    if "min_distance_used_m" not in starts:
+        return None
+    try:
+        used = float(starts["min_distance_used_m"])
+        # Scenes built before the requested distance was recorded used the rule's 1 m.
+        requested = float(starts.get("min_distance_requested_m", 1.0))
+    except (TypeError, ValueError) as e:
+        raise FormatError(path, f"test_starts.min_distance_used_m / min_distance_requested_m must be numbers: {e}")
+    return StartDistance(requested, used)

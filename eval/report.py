@@ -85,7 +85,7 @@ def _write_csv(path: Path, rows: list[dict[str, Any]], fields: list[str]) -> Non
 def write_report(out: Path, title: str = "Active camera localisation: evaluation", frames: bool = True,
                  notes: list[str] | None = None) -> dict[str, Path]:
     """Write the report files into ``out`` from ``out/results``; returns their paths."""
-    from aclkit.uncertainty_format import read_camera_driven
+    from aclkit.uncertainty_format import read_camera_driven, read_start_distance
 
     out = Path(out)
     res = load_results(out / "results")
@@ -151,7 +151,9 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
         with fileio.atomic_path(fig_dir / f"{f.name}.png") as tmp:
             tmp.write_bytes(f.png)
 
-    per_scene = scene_table(metrics)
+    per_scene = scene_table(metrics, start_distance={
+        scene: read_start_distance(d) if d is not None and d.is_dir() else None for scene, d in
+        ((scene, res.scene_dirs.get(scene)) for scene in res.scenes)})
     timing = timing_table(metrics, run)
     modes = outcome_table(metrics)
     settings = res.headers[0].get("protocol", {})

@@ -7,6 +7,7 @@ import html
 import math
 from typing import Any
 
+from aclkit.uncertainty_format import StartDistance
 from eval import methods as M
 from eval.report_results import label, method_order, paper_key
 
@@ -60,14 +61,25 @@ def main_tables(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return tables
 
 
-def scene_table(metrics: dict[str, Any], stream: str = "dense") -> dict[str, Any]:
+def start_distance_cell(d: StartDistance | None) -> str:
+    """The test starts' distance from every well-localised cell, flagged when the stage had to relax it."""
+    if d is None:
+        return "n/a"
+    return f"{d.used_m:g}" + (f" (relaxed from {d.requested_m:g})" if d.relaxed else "")
+
+
+def scene_table(metrics: dict[str, Any], stream: str = "dense",
+                start_distance: dict[str, StartDistance | None] | None = None) -> dict[str, Any]:
+    """Accuracy and steps per scene and method; with ``start_distance`` (scene id -> the uncertainty stage's
+    record) a column says how far from every well-localised cell the scene's test starts are."""
     rows = [r for r in metrics["per_scene"] if r["stream"] == stream]
     methods = sorted({r["method"] for r in rows}, key=method_order)
     scenes = sorted({r["scene"] for r in rows})
-    header = ["Scene"] + [f"{label(m)} acc / #steps" for m in methods]
+    header = ["Scene"] + (["Start distance (m)"] if start_distance is not None else [])
+    header += [f"{label(m)} acc / #steps" for m in methods]
     table_rows = []
     for s in scenes:
-        row = [s]
+        row = [s] + ([start_distance_cell(start_distance.get(s))] if start_distance is not None else [])
         for m in methods:
             hit = [r for r in rows if r["scene"] == s and r["method"] == m]
             row.append(f"{fmt(hit[0]['accuracy'], 1)} / {fmt(hit[0]['steps'], 1)}" if hit else "")

@@ -191,6 +191,28 @@ def test_cost_adds_up_over_the_episodes_and_the_runs_that_made_them(tmp_path):
     assert len(run_history(run_file, second)) == 1  # a damaged record starts again, it does not stop the report
 
 
+def test_the_per_scene_table_says_where_the_start_distance_was_relaxed():
+    from aclkit.uncertainty_format import StartDistance
+    from eval.report_tables import scene_table
+
+    metrics = {"per_scene": [{"stream": "dense", "scene": s, "method": "random", "accuracy": 50.0, "steps": 9.0}
+                             for s in ("a", "b", "c")]}
+    t = scene_table(metrics, start_distance={"a": StartDistance(1.0, 1.0), "b": StartDistance(1.0, 0.5), "c": None})
+    assert t["header"][:2] == ["Scene", "Start distance (m)"]
+    assert [r[1] for r in t["rows"]] == ["1", "0.5 (relaxed from 1)", "n/a"]
+
+
+def test_the_report_reads_each_scenes_start_distance(report):
+    from aclkit.uncertainty_format import read_start_distance
+    from eval.report_tables import start_distance_cell
+
+    md = (report / "report.md").read_text()
+    assert "| Scene | Start distance (m) |" in md
+    recorded = read_start_distance(report.parent / "data" / "scenes" / "oracle-test-00")
+    assert recorded is not None
+    assert f"| oracle-test-00 | {start_distance_cell(recorded)} |" in md
+
+
 def test_dense_vs_sparse_compares_the_same_starts():
     """Sparse variants exist for a few scenes: the dense rows beside them must be over those starts only."""
     from eval.episodes import Episode, StepRecord

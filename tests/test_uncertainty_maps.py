@@ -116,6 +116,10 @@ def test_test_starts_obey_the_distance_rule_and_are_deterministic(built, scene):
     nearest_easy = np.sqrt(((xy[:, None, :] - easy[None, :, :]) ** 2).sum(-1)).min(axis=1)
     assert np.all(nearest_easy >= used - 1e-6)
     assert 0.0 < built["test_starts"]["qualifying_fraction"] <= 1.0
+    # The distance actually used is on record for the evaluation report, relaxed or not.
+    recorded = uf.read_start_distance(scene)
+    assert (recorded.requested_m, recorded.used_m) == (SMALL.test_start_min_distance_m, used)
+    assert built["test_starts"]["relaxed"] == recorded.relaxed == (used < SMALL.test_start_min_distance_m)
     again = select_test_starts(u, tmap, SMALL.test_starts, SMALL.test_start_min_distance_m,
                                SMALL.test_start_max_uncertainty,
                                np.random.default_rng([SEED, SMALL.seed_stream, PART_STARTS]))

@@ -48,7 +48,7 @@ from policy.scene_uncertainty.workers import WorkerPool, available_cores, curren
 
 log = logging.getLogger("aclkit.policy.uncertainty")
 
-INFO_FILE = "info.json"
+INFO_FILE = uf.INFO_FILE
 WORLD_INFO_FILE = "world_driven.json"
 
 
@@ -225,7 +225,9 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
         "world_driven": {k: v for k, v in wd_info.items() if k not in ("settings", "key")},
         "agreement": {k: v for k, v in agree.items() if k != "node_u_wd_seen"},
         "test_starts": {"count": len(sel.poses), "qualifying_fraction": sel.qualifying_fraction,
-                        "min_distance_used_m": sel.min_distance_used_m},
+                        "min_distance_requested_m": params.test_start_min_distance_m,
+                        "min_distance_used_m": sel.min_distance_used_m,
+                        "relaxed": sel.min_distance_used_m < params.test_start_min_distance_m},
     }
     fileio.write_json(layout.uncertainty / INFO_FILE, info)
     log.info("%s: U_cd mean %.3f over cells, U_wd mean %.3f, agreement r = %s, %.0f s", layout.name,
