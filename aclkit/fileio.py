@@ -16,6 +16,8 @@ import contextlib
 import hashlib
 import json
 import os
+import re
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -50,6 +52,9 @@ class FormatError(ValueError):
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
+    The temporary is ``.<stem>.<random>.tmp<suffix>`` (``TEMPORARY_FILE_RE``):
+    a writer killed mid-write leaves it, and ``remove_temporaries`` removes it.
+
     The temporary name keeps the suffix so format-sniffing writers work. On an
     exception the temporary file is removed and ``path`` is left untouched.
     """
@@ -65,6 +70,60 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+# ------------------------------------------------------------------ temporaries
+
+# The random part tempfile puts in mkstemp / mkdtemp names: 8 of [a-z0-9_].
+_TMP_RANDOM = r"[a-z0-9_]{8}"
+# atomic_path's file ".<stem>.<random>.tmp<suffix>" (Blender, saving scene.blend to that name, first
+# writes it with "@" appended).
+TEMPORARY_FILE_RE = re.compile(rf"^\..*\.{_TMP_RANDOM}\.tmp(\.[^./]*)?@?$")
+# temporary_folder's work folders ".<tag>-<random>" (the Cycles renderer's, in a basis stream).
+TEMPORARY_FOLDER_TAGS = ("render",)
+TEMPORARY_FOLDER_RE = re.compile(rf"^\.(?:{'|'.join(TEMPORARY_FOLDER_TAGS)})-{_TMP_RANDOM}$")
+
+
+def temporary_folder(parent: Path | str, tag: str) -> Path:
+    """Make a hidden work folder ``<parent>/.<tag>-<random>``; the caller removes it when done.
+
+    A writer killed before that leaves it behind: ``remove_temporaries`` knows
+    the name (``tag`` must be one of ``TEMPORARY_FOLDER_TAGS``).
+    """
+    if tag not in TEMPORARY_FOLDER_TAGS:
+        raise ValueError(f"temporary folder tag {tag!r} is not one of {TEMPORARY_FOLDER_TAGS}")
+    Path(parent).mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{tag}-", dir=parent))
+
+
+def find_temporaries(root: Path | str) -> list[Path]:
+    """The temporaries of our writers under ``root`` (``atomic_path`` files, ``temporary_folder`` folders), sorted.
+
+    Only these exact name patterns count, never another hidden file; a
+    temporary folder is listed, not what it holds.
+    """
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        here = Path(dirpath)
+        found += [here / n for n in dirnames if TEMPORARY_FOLDER_RE.match(n)]
+        found += [here / n for n in filenames if TEMPORARY_FILE_RE.match(n)]
+        dirnames[:] = [n for n in dirnames if not TEMPORARY_FOLDER_RE.match(n)]
+    return sorted(found)
+
+
+def remove_temporaries(root: Path | str) -> list[Path]:
+    """Remove what writers killed mid-write left under ``root`` (``find_temporaries``); returns what went.
+
+    Only for a folder no live writer is writing into (a scene's partial folder
+    before its build resumes or before its manifest is written).
+    """
+    found = find_temporaries(root)
+    for p in found:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return found
 
 
 @contextlib.contextmanager

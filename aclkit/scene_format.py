@@ -416,8 +416,10 @@ def read_traversable_map(yaml_path: Path | str) -> TraversableMap:
 
 
 def _scene_files(root: Path) -> Iterable[Path]:
+    """The files a manifest lists: every file under ``root`` but the manifest and hidden ones (or in a hidden folder)."""
     for p in sorted(root.rglob("*")):
-        if p.is_file() and p.name != MANIFEST and not p.name.startswith("."):
+        rel = p.relative_to(root).parts
+        if p.is_file() and p.name != MANIFEST and not any(part.startswith(".") for part in rel):
             yield p
 
 
@@ -460,6 +462,8 @@ def verify_manifest(root: Path | str) -> list[str]:
         for p in _scene_files(root):
             if p.relative_to(root).as_posix() not in files:
                 problems.append(f"{p}: not listed in the manifest")
+        for p in fileio.find_temporaries(root):  # a complete folder holds none (datasets/FORMAT.md)
+            problems.append(f"{p}: a temporary left by an interrupted write")
     return problems
 
 

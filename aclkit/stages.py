@@ -90,7 +90,7 @@ STAGE_VERSIONS: dict[str, int] = {
     "scan": 1,
     "render": 1,
     "shade": 1,
-    "model": 1,
+    "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged
     "qa": 1,
     "relocaliser": 1,
     "uncertainty": 2,  # 2: lattice format 2 with the stop rules' evidence

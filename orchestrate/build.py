@@ -14,7 +14,8 @@ stage's code lives with the package that owns its outputs; this module only
 runs them. The work happens in a hidden ``.<id>.partial`` folder; a scene
 gets its final name only once every stage has finished and its manifest is
 written. A complete scene is skipped on a rerun, a damaged one is rebuilt,
-an interrupted one resumes at its first unfinished stage.
+an interrupted one resumes at its first unfinished stage, after the
+temporaries its killed writers left are removed (``fileio.remove_temporaries``).
 """
 
 from __future__ import annotations
@@ -104,6 +105,15 @@ def stage_function(stage: str) -> StageFn:
     return getattr(importlib.import_module(module), name)
 
 
+def _remove_temporaries(work: Path, left_by: str) -> None:
+    """Remove the temporaries (``fileio.find_temporaries``) a killed writer left in the partial folder ``work``."""
+    if work.is_dir():
+        removed = fileio.remove_temporaries(work)
+        if removed:
+            log.info("%s: removed %d temporaries left by %s: %s", work.name, len(removed), left_by,
+                     ", ".join(p.relative_to(work).as_posix() for p in removed[:5]))
+
+
 def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Sequence[str],
                 done: Sequence[str] = ()) -> SceneResult:
     """Run the stages in the scene's partial folder; write the manifest and move it into place.
@@ -127,6 +137,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         shutil.rmtree(work)  # the first stage never finished: start clean
     finished = [s for s in SCENE_STAGES if s in set(stages) | set(done)]
     clear_build_failure(scene_dir)
+    _remove_temporaries(work, "an interrupted run")
     for stage in finished:
         if stage_marker(work, stage).exists():
             continue
@@ -148,6 +159,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         stage_marker(work, stage).touch()
     for stage in finished:
         stage_marker(work, stage).unlink()
+    _remove_temporaries(work, "a stage's killed writer")  # e.g. a renderer killed after its last frame
     write_manifest(work, scene_manifest_record(finished))
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")

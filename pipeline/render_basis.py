@@ -28,7 +28,6 @@ import dataclasses
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable
@@ -137,6 +136,7 @@ def render_stream(scene_dir: Path | str, recipe_path: str,
         raise fileio.FormatError(layout.scan_plan, "field 'intrinsics': image size differs from the recipe's render size")
     dense = layout.stream(plan["stream"])
     dense.mkdir(parents=True, exist_ok=True)
+    fileio.remove_temporaries(dense)  # an interrupted render's work folder and half-written frame files
     write_intrinsics(dense / "intrinsics.yaml", intr)
     done = set(list_frames(dense))
     todo = [k for k in plan["keyframes"] if k["name"] not in done]
@@ -153,7 +153,7 @@ def render_stream(scene_dir: Path | str, recipe_path: str,
         scene = bpy.context.scene
         configure_cycles(bpy, scene, recipe.render)
         camera = add_camera(bpy, scene, intr, recipe.render.max_depth_m)
-        work = Path(tempfile.mkdtemp(prefix=".render-", dir=dense))
+        work = fileio.temporary_folder(dense, "render")  # .render-<random>: a resumed build removes a left one
         add_depth_output(bpy, scene, work)
         colour_png = work / "colour.png"
         settings = scene.render.image_settings

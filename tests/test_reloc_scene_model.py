@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from aclkit import fileio
 from aclkit.exchange import read_7scenes_frame, read_7scenes_intrinsics
 from policy.scene.renderer import Open3DRenderer
 from policy.scene.model import FusionConfig, build_scene_model, compare_depth, read_mesh
@@ -69,3 +70,81 @@ def test_model_from_a_7scenes_folder(seven_scenes, tmp_path):
             (src / f"{n}.{part}").symlink_to(seven_scenes / f"{n}.{part}")
     info = build_scene_model_from_folder(src, tmp_path / "model", FusionConfig(voxel_size=0.03))
     assert info["frames"] == ["frame-000000", "frame-000010"] and info["triangles"] > 1000
+
+
+def test_the_same_frames_give_the_same_model_bytes_whatever_the_threads(frames, tmp_path):
+    """Open3D's TSDF extraction orders vertices by thread scheduling; the files are written in a canonical order."""
+    import open3d as o3d
+
+    intr, fs = frames
+    threads = o3d.utility.get_max_threads()
+    digests = []
+    try:
+        for i, n in enumerate((1, threads, threads)):  # one thread, then all of them twice (their order varies)
+            o3d.utility.set_max_threads(n)
+            build_scene_model(fs, intr, tmp_path / f"model-{i}", FusionConfig(voxel_size=0.02))
+            digests.append({f: fileio.sha256_file(tmp_path / f"model-{i}" / f) for f in ("mesh.ply", "points.ply",
+                                                                                       "model.json")})
+    finally:
+        o3d.utility.set_max_threads(threads)
+    assert digests[0] == digests[1] == digests[2]
+    # Canonical order: vertices and points by position, x first.
+    mesh = read_mesh(tmp_path / "model-0" / "mesh.ply")
+    xs = np.asarray(mesh.vertices)[:, 0]
+    assert len(xs) > 10_000 and np.all(np.diff(xs) >= -1e-5 * np.ptp(xs))
+    pts = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "model-0" / "points.ply")).points)[:, 0]
+    assert np.all(np.diff(pts) >= -1e-5 * np.ptp(pts))
+
+
+def test_canonical_mesh_and_points_do_not_depend_on_the_input_order():
+    import open3d as o3d
+
+    from policy.scene.model import canonical_mesh, canonical_points
+
+    rng = np.random.default_rng(3)
+    v = rng.integers(0, 4, (60, 3)).astype(np.float64) * 0.5  # many equal positions: ties broken by colour
+    c = rng.integers(0, 2, (60, 3)).astype(np.float64)
+    v[7], c[7] = v[3], c[3]  # an exact duplicate vertex: merged
+    n = rng.normal(size=(60, 3))
+    n[7] = n[3]
+    t = np.array([[a, b, d] for a, b, d in rng.integers(0, 60, (200, 3)) if len({a, b, d}) == 3])
+    t = np.vstack([t, [[3, 7, 10], [10, 3, 7], [7, 5, 3]]])  # degenerate once 3 and 7 are merged: kept
+
+    def mesh(perm, rot, tri_perm):
+        inv = np.argsort(perm)
+        m = o3d.geometry.TriangleMesh()
+        m.vertices, m.vertex_normals = o3d.utility.Vector3dVector(v[perm]), o3d.utility.Vector3dVector(n[perm])
+        m.vertex_colors = o3d.utility.Vector3dVector(c[perm])
+        tris = np.roll(inv[t], rot, axis=1)[tri_perm]  # rotating a triangle keeps its winding
+        m.triangles = o3d.utility.Vector3iVector(tris.astype(np.int32))
+        return m
+
+    def arrays(m):
+        return [np.asarray(a).copy() for a in (m.vertices, m.vertex_normals, m.vertex_colors, m.triangles)]
+
+    ident = np.arange(60)
+    want = arrays(canonical_mesh(mesh(ident, 0, np.arange(len(t)))))
+    assert len(want[0]) == 59 and len(want[3]) == len(t)  # the duplicate merged, no triangle dropped
+    for k in range(3):
+        got = arrays(canonical_mesh(mesh(rng.permutation(60), k, rng.permutation(len(t)))))
+        for a, b in zip(want, got):
+            np.testing.assert_array_equal(a, b)
+    # The same surface: every triangle's corners (position, colour) in the same cyclic order.
+    out = canonical_mesh(mesh(ident, 0, np.arange(len(t))))
+    ov, oc, ot = np.asarray(out.vertices), np.asarray(out.vertex_colors), np.asarray(out.triangles)
+
+    def corners(verts, cols, tris):
+        keys = [tuple(np.column_stack([verts[tri], cols[tri]]).ravel()) for tri in tris]
+        return sorted(min(k[i * 6:] + k[:i * 6] for i in range(3)) for k in keys)
+
+    assert corners(ov, oc, ot) == corners(v, c, t)
+
+    pc = o3d.geometry.PointCloud()
+    pc.points, pc.colors = o3d.utility.Vector3dVector(v), o3d.utility.Vector3dVector(c)
+    perm = rng.permutation(60)
+    pp = o3d.geometry.PointCloud()
+    pp.points, pp.colors = o3d.utility.Vector3dVector(v[perm]), o3d.utility.Vector3dVector(c[perm])
+    a, b = canonical_points(pc), canonical_points(pp)
+    np.testing.assert_array_equal(np.asarray(a.points), np.asarray(b.points))
+    np.testing.assert_array_equal(np.asarray(a.colors), np.asarray(b.colors))
+    assert len(a.points) == 60  # points are only sorted, never merged

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -179,6 +180,36 @@ def test_manifest_detects_corruption_missing_and_extra_files(tmp_path):
     assert any("missing" in p for p in problems) and any("not listed" in p for p in problems)
     (tmp_path / "manifest.json").write_text("{")
     assert "unreadable manifest" in verify_manifest(tmp_path)[0]
+
+
+def test_temporaries_are_named_by_exact_patterns_and_a_complete_folder_holds_none(tmp_path):
+    rng = np.random.default_rng(0)
+    stream = SceneLayout(tmp_path).stream("seq-test")
+    write_intrinsics(stream / "intrinsics.yaml", INTR)
+    write_frame(stream, make_frame(0, rng))
+    # What killed writers leave, made by the writers themselves: atomic_path's file (never renamed into
+    # place), Blender saving to that name ("@" appended), the renderer's work folder with its colour.png.
+    writing = [fileio.atomic_path(tmp_path / "model" / "mesh.ply"), fileio.atomic_path(tmp_path / "scene.blend")]
+    half = writing[0].__enter__()
+    half.write_bytes(b"ply\n")
+    blend = writing[1].__enter__()
+    blend.rename(f"{blend}@")
+    work = fileio.temporary_folder(stream, "render")
+    (work / "colour.png").write_bytes(b"png")
+    # Hidden files of other names are not ours: never taken for temporaries.
+    for name in (".notes", ".mesh.tmp.ply", ".mesh.abc.tmp.ply", ".render-mine", ".stage-model.done"):
+        (tmp_path / name).write_text("mine")
+    (tmp_path / ".render-cache").mkdir()
+    assert fileio.find_temporaries(tmp_path) == sorted([half, Path(f"{blend}@"), work])
+    manifest = write_manifest(tmp_path)
+    assert not any(rel.startswith(".") or "/." in rel for rel in manifest["files"])  # hidden files never listed
+    problems = verify_manifest(tmp_path)
+    assert len(problems) == 3 and all("a temporary left by an interrupted write" in p for p in problems)
+    assert fileio.remove_temporaries(tmp_path) == sorted([half, Path(f"{blend}@"), work])
+    assert verify_manifest(tmp_path) == [] and fileio.find_temporaries(tmp_path) == []
+    assert (tmp_path / ".mesh.abc.tmp.ply").is_file() and (tmp_path / ".render-cache").is_dir()
+    with pytest.raises(ValueError):
+        fileio.temporary_folder(tmp_path, "scratch")  # only the tags the patterns name
 
 
 def test_partial_manifest_ignores_unlisted_files(tmp_path):

@@ -8,6 +8,12 @@ into the scene's ``model/`` slot (``SceneLayout.scene_model``) as
 * ``points.ply``: coloured point cloud (the TSDF's surface points);
 * ``model.json``: the settings and frames that made it.
 
+Both PLY files are written in a canonical order (``canonical_mesh``,
+``canonical_points``): Open3D's extraction walks its hash map in an order that
+depends on thread scheduling, so the same frames would otherwise give the same
+vertices in another order, other checksums and, downstream, another U_wd
+sample (it draws points by index).
+
 Fusion uses Open3D's tensor VoxelBlockGrid (a sparse, hashed TSDF: the
 "scalable" volume). Pixel convention: ``aclkit.conventions.Intrinsics`` puts
 pixel centres at integer + 0.5; Open3D puts them at integers, so its
@@ -144,6 +150,96 @@ def fuse(frames: list[Frame], intr: Intrinsics, config: FusionConfig | None = No
     return vbg, [f.name for f, _ in kept]
 
 
+def _canonical_order(rows: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """The order sorting ``rows`` (N, K) by the uint64 ``key`` (N,), rows of equal key by their values
+    (lexicographically): it depends only on the set of rows, not on the order they come in."""
+    order = np.argsort(key)
+    k = key[order]
+    tie = k[1:] == k[:-1]
+    if tie.any():  # the runs of equal keys, each sorted by its rows' values
+        members = np.flatnonzero(np.r_[tie, False] | np.r_[False, tie])
+        run = np.cumsum(np.r_[True, ~tie])[members]
+        sub = order[members]
+        order[members] = sub[np.lexsort(tuple(rows[sub].T[::-1]) + (run,))]
+    return order
+
+
+def _position_key(xyz: np.ndarray, bits: int = 21) -> np.ndarray:
+    """uint64 of positions (N, 3) quantised to ``bits`` per axis over their bounding box, x most significant."""
+    lo = xyz.min(axis=0)
+    extent = np.maximum(xyz.max(axis=0) - lo, 1e-12)
+    q = np.floor((xyz - lo) / extent * ((1 << bits) - 1)).astype(np.uint64)
+    return (q[:, 0] << np.uint64(2 * bits)) | (q[:, 1] << np.uint64(bits)) | q[:, 2]
+
+
+def _sorted_rows(columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(order, first) of the rows of the side-by-side ``columns`` (the first the (N, 3) positions):
+    ``order`` sorts them by quantised position, ties by their exact values (position, then the other
+    columns); ``first[i]`` is False where sorted row i equals row i - 1."""
+    rows = np.column_stack([np.asarray(c, dtype=np.float64) for c in columns])
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
+    key = _position_key(rows[:, :3])
+    order = _canonical_order(rows, key)
+    first = np.ones(len(rows), dtype=bool)
+    tie = np.flatnonzero(key[order[1:]] == key[order[:-1]]) + 1  # equal rows have equal keys
+    first[tie] = (rows[order[tie]] != rows[order[tie - 1]]).any(axis=1)
+    return order, first
+
+
+def canonical_mesh(mesh):
+    """The legacy TriangleMesh in a canonical order that depends only on its geometry, not on how it was extracted.
+
+    Vertices sorted by position (quantised to 21 bits an axis over the bounding
+    box, x first; equal ones by their exact position, normal and colour),
+    exact duplicates (same position, normal and colour; TSDF zeros on voxel
+    corners make them) merged; each triangle re-indexed and rotated to its
+    lexicographically smallest rotation (winding kept), the triangles sorted.
+    No triangle is dropped. The same surface therefore gives the same bytes.
+    """
+    import open3d as o3d
+
+    v = np.asarray(mesh.vertices)
+    attrs = [v] + [a for a in (np.asarray(mesh.vertex_normals), np.asarray(mesh.vertex_colors)) if len(a) == len(v)]
+    order, first = _sorted_rows(attrs)
+    new_index = np.empty(len(v), dtype=np.int64)
+    new_index[order] = np.cumsum(first) - 1
+    keep = order[first]
+    given = new_index.astype(np.int32)[np.asarray(mesh.triangles).reshape(-1, 3)]
+    tris = given.copy()
+    for k in (1, 2):  # the smallest of (a, b, c), (b, c, a), (c, a, b): the winding is kept
+        t = np.roll(given, -k, axis=1)
+        less = (t[:, 0] < tris[:, 0]) | ((t[:, 0] == tris[:, 0]) & (
+            (t[:, 1] < tris[:, 1]) | ((t[:, 1] == tris[:, 1]) & (t[:, 2] < tris[:, 2]))))
+        tris[less] = t[less]
+    key = (tris[:, 0].astype(np.uint64) << np.uint64(32)) | tris[:, 1].astype(np.uint64)
+    tris = tris[_canonical_order(tris, key)]
+    out = o3d.geometry.TriangleMesh()
+    out.vertices = o3d.utility.Vector3dVector(v[keep])
+    if mesh.has_vertex_normals():
+        out.vertex_normals = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_normals)[keep])
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[keep])
+    out.triangles = o3d.utility.Vector3iVector(tris)
+    return out
+
+
+def canonical_points(points):
+    """The legacy PointCloud with its points sorted like ``canonical_mesh``'s vertices (none merged)."""
+    import open3d as o3d
+
+    p = np.asarray(points.points)
+    attrs = [p] + [a for a in (np.asarray(points.normals), np.asarray(points.colors)) if len(a) == len(p)]
+    order, _ = _sorted_rows(attrs)
+    out = o3d.geometry.PointCloud()
+    out.points = o3d.utility.Vector3dVector(p[order])
+    if points.has_normals():
+        out.normals = o3d.utility.Vector3dVector(np.asarray(points.normals)[order])
+    if points.has_colors():
+        out.colors = o3d.utility.Vector3dVector(np.asarray(points.colors)[order])
+    return out
+
+
 def build_scene_model(frames: Iterable[Frame], intr: Intrinsics, out_dir: Path | str,
                       config: FusionConfig | None = None) -> dict[str, Any]:
     """Fuse the basis stream and write mesh, point cloud and info into ``out_dir``; returns the info.
@@ -161,6 +257,7 @@ def build_scene_model(frames: Iterable[Frame], intr: Intrinsics, out_dir: Path |
     points = vbg.extract_point_cloud(weight_threshold=config.min_weight).to_legacy()
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.clip(np.asarray(mesh.vertex_colors), 0.0, 1.0))
     points.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(points.colors), 0.0, 1.0))
+    mesh, points = canonical_mesh(mesh), canonical_points(points)  # same frames, same bytes
     out_dir.mkdir(parents=True, exist_ok=True)
     with fileio.atomic_path(out_dir / MESH_NAME) as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
