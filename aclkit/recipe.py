@@ -276,10 +276,23 @@ def validate_shade(p: ShadeParams, where: Path | str) -> ShadeParams:
     return p
 
 
+# The splits of a dataset, in build order. "val" is for every choice tuned on data (thresholds, stop-rule
+# settings, rewards, checkpoints); "test" is touched only for final numbers. A val scene is drawn like a test
+# scene (the test split's area target), so what is tuned on val carries to test.
+SPLITS = ("train", "val", "test")
+
+
 @dataclass
 class Splits:
     train: int = 1
+    val: int = 0
     test: int = 1
+
+    def count(self, split: str) -> int:
+        """Scenes in ``split`` (one of ``SPLITS``)."""
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        return getattr(self, split)
 
 
 @dataclass
@@ -386,8 +399,8 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
             raise FormatError(where, f"key '{key}': {msg}")
 
     need(recipe.name.replace("-", "").replace("_", "").isalnum(), "name", f"{recipe.name!r} must be alphanumeric with - or _")
-    need(recipe.splits.train >= 0 and recipe.splits.test >= 0, "splits", "counts must be >= 0")
-    need(recipe.splits.train + recipe.splits.test > 0, "splits", "a recipe needs at least one scene")
+    need(all(recipe.splits.count(sp) >= 0 for sp in SPLITS), "splits", "counts must be >= 0")
+    need(sum(recipe.splits.count(sp) for sp in SPLITS) > 0, "splits", "a recipe needs at least one scene")
     need(1 <= s.rooms_min <= s.rooms_max <= 4, "scene.rooms_min", "need 1 <= rooms_min <= rooms_max <= 4")
     need(0 < s.area_min_m2 <= s.area_max_m2, "scene.area_min_m2", "need 0 < area_min_m2 <= area_max_m2")
     need(0 < s.wall_height_min <= s.wall_height_max, "scene.wall_height_min", "need 0 < min <= max")
@@ -488,7 +501,8 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
 
 # ---------------------------------------------------------------- scene list
 
-_SPLIT_STREAMS = {"train": 0, "test": 1}
+# Seed stream of each split: a scene's seed is derived from the recipe's seed, its split's stream and its index.
+SPLIT_STREAMS = {"train": 0, "test": 1, "val": 2}
 
 
 def derive_seed(*parts: int) -> int:
@@ -497,10 +511,10 @@ def derive_seed(*parts: int) -> int:
 
 
 def scene_specs(recipe: Recipe) -> list[SceneSpec]:
-    """The recipe's scenes in a fixed order: train then test."""
+    """The recipe's scenes in a fixed order: train, val, test."""
     specs = []
-    for split, count in (("train", recipe.splits.train), ("test", recipe.splits.test)):
-        for i in range(count):
+    for split in SPLITS:
+        for i in range(recipe.splits.count(split)):
             specs.append(SceneSpec(f"{recipe.name}-{split}-{i:02d}", split, i,
-                                   derive_seed(recipe.seed, _SPLIT_STREAMS[split], i)))
+                                   derive_seed(recipe.seed, SPLIT_STREAMS[split], i)))
     return specs

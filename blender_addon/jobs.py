@@ -185,24 +185,12 @@ class Workspace:
 
 
 def clean_temporaries(work: Path) -> list[Path]:
-    """Remove what a killed stage can leave behind: the renderer's ``.render-*`` folders and atomic-write temporaries.
+    """Remove what a killed stage can leave behind, as ``make dataset`` does (``aclkit.fileio.remove_temporaries``:
+    the renderer's ``.render-*`` folders and atomic-write temporaries, by their exact name patterns), so an
+    exported folder equals its output."""
+    from aclkit import fileio
 
-    Both are hidden and would never be listed in a manifest, but ``make dataset``
-    leaves no such files, and an exported folder must equal its output.
-    """
-    removed = []
-    if not work.is_dir():
-        return removed
-    for p in sorted(work.rglob(".render-*")):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-            removed.append(p)
-    for p in sorted(work.rglob(".*")):
-        # fileio.atomic_path names temporaries ".<stem>.<random>.tmp<suffix>"; Blender adds "@" while saving.
-        if p.is_file() and ".tmp" in p.name and not p.name.startswith(".stage-"):
-            p.unlink(missing_ok=True)
-            removed.append(p)
-    return removed
+    return fileio.remove_temporaries(work) if work.is_dir() else []
 
 
 # ------------------------------------------------------------------ one worker process

@@ -88,7 +88,8 @@ class ScenePlan:
 
 
 def split_mean_area(params: SceneParams, split: str) -> float:
-    return params.area_mean_test_m2 if split == "test" else params.area_mean_train_m2
+    """The split's target mean floor area: val scenes are drawn like test scenes (``aclkit.recipe.SPLITS``)."""
+    return params.area_mean_test_m2 if split in ("test", "val") else params.area_mean_train_m2
 
 
 def target_area(params: SceneParams, split: str, quantile: float) -> float:
