@@ -198,8 +198,8 @@ class SceneMetadata:
             raise FormatError(where, f"field 'scene_id': {self.scene_id!r} is not a safe folder name")
         if self.format_version != FORMAT_VERSION:
             raise FormatError(where, f"field 'format_version': {self.format_version}, this reader knows {FORMAT_VERSION}")
-        if self.split not in ("train", "test", "unassigned"):
-            raise FormatError(where, f"field 'split': {self.split!r} is not train, test or unassigned")
+        if self.split not in ("train", "val", "test", "unassigned"):  # aclkit.recipe.SPLITS + unassigned
+            raise FormatError(where, f"field 'split': {self.split!r} is not train, val, test or unassigned")
         if not (math.isfinite(self.area_m2) and self.area_m2 >= 0):
             raise FormatError(where, f"field 'area_m2': {self.area_m2} is not a non-negative number")
         for name in ("bounds_min", "bounds_max"):

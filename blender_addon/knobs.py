@@ -42,7 +42,7 @@ KNOBS: dict[str, Knob] = {
     "repetition": Knob("scene.repetition", "Repetition", float),
     "clutter": Knob("scene.clutter", "Clutter", float),
 }
-SPLITS = ("train", "test")
+SPLITS = recipes.SPLITS
 
 
 class KnobError(ValueError):
@@ -121,11 +121,11 @@ def choose_scene(recipe: Recipe, split: str, index: int) -> SceneSpec:
     """The recipe's scene ``<name>-<split>-<index>`` with the seed ``make dataset`` gives it."""
     if split not in SPLITS:
         raise KnobError("split", f"Split: must be one of {SPLITS}, got {split!r}")
-    count = recipe.splits.train if split == "train" else recipe.splits.test
+    count = recipe.splits.count(split)
     if not 0 <= index < count:
         raise KnobError("index", f"Scene: the recipe has {count} {split} scene(s), so the index must lie in "
                                  f"0..{count - 1}, got {index}" if count else
-                        f"Scene: the recipe has no {split} scenes; choose the other split")
+                        f"Scene: the recipe has no {split} scenes; choose another split")
     return next(s for s in recipes.scene_specs(recipe) if s.split == split and s.index == index)
 
 

@@ -42,7 +42,9 @@ class AclkitSettings(bpy.types.PropertyGroup):
                          description="Name of the resolved recipe (and of its scene ids); empty: the base recipe's")
     seed: IntProperty(name="Seed", default=20221023, min=0,
                       description="The recipe's seed; each scene's seed is derived from it, the split and the index")
-    split: EnumProperty(name="Split", items=[("train", "Train", "A train scene"), ("test", "Test", "A test scene")],
+    split: EnumProperty(name="Split", items=[("train", "Train", "A train scene"),
+                                             ("val", "Val", "A validation scene (drawn like a test scene)"),
+                                             ("test", "Test", "A test scene")],
                         default="train")
     index: IntProperty(name="Scene", default=0, min=0, description="Index of the scene within its split")
     rooms_min: IntProperty(name="Rooms min", default=1, min=1, max=4)

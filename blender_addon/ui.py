@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import bpy
 
-_SPLIT_STREAMS = {"train": 0, "test": 1}  # as aclkit.recipe.scene_specs
 _base_names: dict[str, tuple[float, str]] = {}  # recipe file -> (mtime, name): the panel redraws often
 
 
@@ -20,10 +19,10 @@ def _base_name(base: str) -> str:
 
 def _scene_label(settings) -> str:
     """``<name>-<split>-<NN> (seed S)``: the scene the knobs choose, with the seed make dataset gives it."""
-    from aclkit.recipe import derive_seed
+    from aclkit.recipe import SPLIT_STREAMS, derive_seed
 
     name = settings.name.strip() or _base_name(settings.recipe)
-    seed = derive_seed(settings.seed, _SPLIT_STREAMS[settings.split], settings.index)
+    seed = derive_seed(settings.seed, SPLIT_STREAMS[settings.split], settings.index)
     return f"{name}-{settings.split}-{settings.index:02d} (seed {seed})"
 
 

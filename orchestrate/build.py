@@ -84,8 +84,7 @@ def write_dataset_skeleton(recipe: Recipe, out: Path) -> list[SceneSpec]:
             raise fileio.FormatError(existing, f"this folder holds a dataset of a different recipe (differs at "
                                      f"{', '.join(clashes[:5])}); choose another OUT or delete the folder")
     fileio.write_yaml(existing, resolved)
-    splits = {"train": [s.scene_id for s in specs if s.split == "train"],
-              "test": [s.scene_id for s in specs if s.split == "test"]}
+    splits = {split: [s.scene_id for s in specs if s.split == split] for split in recipes.SPLITS}
     fileio.write_yaml(out / "splits.yaml", splits)
     return specs
 
@@ -207,14 +206,14 @@ def build_dataset(recipe_name: str | Path, out: Path | str, stages: Sequence[str
     ``executor`` spreads the scenes over local processes or a Ray cluster
     (``aclkit.executor``); by default they are built one after another here.
     """
-    if split not in (None, "train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    if split not in (None, *recipes.SPLITS):
+        raise ValueError(f"split must be one of {recipes.SPLITS}, got {split!r}")
     out = Path(out)
     stages = check_stages(stages)
     recipe = recipes.load_recipe(recipe_name)
     specs = write_dataset_skeleton(recipe, out)
-    log.info("recipe %s: %d scenes (%d train, %d test) -> %s", recipe.name, len(specs),
-             recipe.splits.train, recipe.splits.test, out)
+    log.info("recipe %s: %d scenes (%d train, %d val, %d test) -> %s", recipe.name, len(specs),
+             recipe.splits.train, recipe.splits.val, recipe.splits.test, out)
     require_stage(pipeline_stages.SCENE_BUILDER, "procedural scene generator", "issue #3")
     tasks = [SceneTask(spec, out / "recipe.yaml", out / "scenes" / spec.scene_id, tuple(stages))
              for spec in specs if split in (None, spec.split)]

@@ -38,7 +38,7 @@ def cmd_dataset(args: argparse.Namespace) -> int:
 def cmd_recipes(args: argparse.Namespace) -> int:
     for name in recipes.available_recipes():
         r = recipes.load_recipe(name)
-        print(f"{name:<16} {r.splits.train:>3} train {r.splits.test:>3} test  {r.description}")
+        print(f"{name:<16} {r.splits.train:>3} train {r.splits.val:>3} val {r.splits.test:>3} test  {r.description}")
     return 0
 
 
@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="dataset folder (default: data/<recipe>)")
     s.add_argument("--stages", default=",".join(SCENE_STAGES),
                    help=f"comma-separated scene stages to run, in order (default: {','.join(SCENE_STAGES)})")
-    s.add_argument("--split", choices=["train", "test"], default=None, help="build only this split's scenes")
+    s.add_argument("--split", choices=list(recipes.SPLITS), default=None, help="build only this split's scenes")
     s.add_argument("--workers", type=int, default=1,
                    help="scenes built at once in local processes (default 1: one after another)")
     s.add_argument("--ray-address", default=None,

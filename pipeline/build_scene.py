@@ -39,7 +39,6 @@ from pipeline.traversable import MapResult, compute_map
 
 log = logging.getLogger("aclkit.pipeline")
 
-_SPLIT_STREAM = {"train": 0, "test": 1}
 _AREA_STREAM = 101  # derive_seed stream for the area strata, apart from scene seeds
 
 
@@ -58,8 +57,8 @@ def area_target(recipe: Recipe, scene_id: str, split: str, seed: int) -> tuple[f
     specs = [s for s in recipes.scene_specs(recipe) if s.scene_id == scene_id and s.split == split]
     jitter = float(np.random.Generator(np.random.PCG64(recipes.derive_seed(seed, _AREA_STREAM))).uniform())
     if specs:
-        count = recipe.splits.train if split == "train" else recipe.splits.test
-        split_seed = recipes.derive_seed(recipe.seed, _AREA_STREAM, _SPLIT_STREAM[split])
+        count = recipe.splits.count(split)
+        split_seed = recipes.derive_seed(recipe.seed, _AREA_STREAM, recipes.SPLIT_STREAMS[split])
         q = stratified_quantile(specs[0].index, count, split_seed, jitter)
         return target_area(recipe.scene, split, q), f"stratum {specs[0].index}/{count}"
     return target_area(recipe.scene, split, jitter), "seed draw"
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline.build_scene", description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", required=True, help="recipe name or YAML path")
     ap.add_argument("--scene-id", required=True)
-    ap.add_argument("--split", required=True, choices=("train", "test", "unassigned"))
+    ap.add_argument("--split", required=True, choices=(*recipes.SPLITS, "unassigned"))
     ap.add_argument("--seed", required=True, type=int)
     ap.add_argument("--out", required=True, type=Path, help="scene folder to write")
     ap.add_argument("--no-blend", action="store_true", help="skip Blender (mesh, map and metadata only)")

@@ -61,7 +61,7 @@ def test_missing_generator_fails_clearly_after_writing_the_scene_list(tmp_path, 
     assert code == 3
     assert "not implemented yet" in caplog.text
     splits = fileio.read_yaml(out / "splits.yaml")
-    assert splits == {"train": ["mini-train-00"], "test": ["mini-test-00"]}
+    assert splits == {"train": ["mini-train-00"], "val": [], "test": ["mini-test-00"]}
     assert not (out / "scenes").exists() and not (out / "manifest.json").exists()
 
 
@@ -232,6 +232,19 @@ def test_cli_import_export_verify(seven_scenes, tmp_path, capsys):
     assert "no manifest" in capsys.readouterr().out
 
 
+def test_a_validation_split_is_built_listed_and_complete(tmp_path, fake_builder):
+    recipe = tmp_path / "tiny-val.yaml"
+    recipe.write_text(yaml.safe_dump({"name": "tiny", "seed": 3, "splits": {"train": 1, "val": 1, "test": 1}}))
+    out = tmp_path / "data"
+    results = build.build_dataset(recipe, out, stages=("scene",), split="val")
+    assert [(r.scene_id, r.split, r.status) for r in results] == [("tiny-val-00", "val", "complete")]
+    assert fileio.read_yaml(out / "splits.yaml") == {"train": ["tiny-train-00"], "val": ["tiny-val-00"],
+                                                     "test": ["tiny-test-00"]}
+    build.build_dataset(recipe, out, stages=("scene",))
+    assert build.verify_dataset(out) == [] and fileio.read_json(out / "manifest.json")["scenes"] == [
+        "tiny-train-00", "tiny-val-00", "tiny-test-00"]
+
+
 def test_building_one_split(tmp_path, fake_builder):
     out = tmp_path / "data"
     results = build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="train")
@@ -239,8 +252,10 @@ def test_building_one_split(tmp_path, fake_builder):
     assert not (out / "manifest.json").exists()  # the test split is still missing
     build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="test")
     assert build.verify_dataset(out) == []
-    with pytest.raises(ValueError, match="split"):
-        build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="val")
+    # A recipe without val scenes builds none; an unknown split name is refused.
+    assert build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="val") == []
+    with pytest.raises(ValueError, match="split must be one of"):
+        build.build_dataset(recipe_file(tmp_path), out, stages=("scene",), split="validation")
 
 
 def test_a_stage_list_without_what_a_stage_reads_is_refused_before_anything_is_written(tmp_path, caplog):

@@ -17,20 +17,31 @@ def test_embedded_recipes_load_and_validate():
         assert r.name == name
 
 
-def test_acl_synthetic_has_the_papers_split():
+def test_acl_synthetic_has_the_papers_split_and_a_validation_split():
     r = recipes.load_recipe("acl-synthetic")
-    assert (r.splits.train, r.splits.test) == (15, 20)
+    assert (r.splits.train, r.splits.val, r.splits.test) == (15, 5, 20)
     assert (r.scene.area_min_m2, r.scene.area_max_m2) == (25.0, 75.0)
 
 
 def test_scene_list_is_deterministic_and_distinct():
     r = recipes.load_recipe("acl-synthetic")
     a, b = recipes.scene_specs(r), recipes.scene_specs(recipes.load_recipe("acl-synthetic"))
-    assert a == b and len(a) == 35
-    assert len({s.seed for s in a}) == 35 and len({s.scene_id for s in a}) == 35
-    assert [s.split for s in a] == ["train"] * 15 + ["test"] * 20
+    assert a == b and len(a) == 40
+    assert len({s.seed for s in a}) == 40 and len({s.scene_id for s in a}) == 40
+    assert [s.split for s in a] == ["train"] * 15 + ["val"] * 5 + ["test"] * 20
     r.seed += 1
     assert {s.seed for s in recipes.scene_specs(r)}.isdisjoint({s.seed for s in a})
+
+
+def test_adding_a_validation_split_keeps_every_train_and_test_scene():
+    # Each split has its own seed stream, so a recipe's train and test scenes do not move when val scenes are
+    # added: a dataset built before the validation split keeps its scenes.
+    r = recipes.load_recipe("acl-synthetic")
+    with_val = {s.scene_id: s.seed for s in recipes.scene_specs(r) if s.split != "val"}
+    r.splits.val = 0
+    assert {s.scene_id: s.seed for s in recipes.scene_specs(r)} == with_val
+    with pytest.raises(ValueError, match="split must be one of"):
+        r.splits.count("validation")
 
 
 def write(tmp_path, data) -> str:
@@ -49,6 +60,7 @@ def write(tmp_path, data) -> str:
     ({"name": "x", "scene": {"doorway_width_min": 0.5}}, "at least 0.8 m"),
     ({"name": "x", "map": {"resolution_m": 0.1}}, "1-5 cm"),
     ({"name": "x", "splits": {"train": 0, "test": 0}}, "at least one scene"),
+    ({"name": "x", "splits": {"train": 1, "val": -1}}, "counts must be >= 0"),
     ({"description": "no name"}, "name"),
     ([1, 2], "must be a mapping"),
 ])

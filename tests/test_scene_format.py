@@ -126,7 +126,7 @@ def test_metadata_round_trip_and_validation(tmp_path):
     with pytest.raises(FormatError, match=r"scene.yaml: unknown field\(s\) \['colour'\]"):
         read_metadata(layout)
     with pytest.raises(FormatError, match="field 'split'"):
-        write_metadata(layout, SceneMetadata("a", 1, "r", "g", split="val"))
+        write_metadata(layout, SceneMetadata("a", 1, "r", "g", split="validation"))
     with pytest.raises(FormatError, match="field 'scene_id'"):
         write_metadata(layout, SceneMetadata("../escape", 1, "r", "g"))
 

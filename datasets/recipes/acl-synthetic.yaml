@@ -1,10 +1,11 @@
-# The paper's ACL-synthetic statistics: 15 train + 20 test indoor scenes,
+# The paper's ACL-synthetic statistics: 15 train + 20 test indoor scenes (plus 5 validation scenes of our own,
+# drawn like test scenes, for every choice tuned on data),
 # 25-75 m^2 (train mean ~38 m^2, test mean ~43 m^2), textureless walls,
 # repetitive objects and similar rooms.
 name: acl-synthetic
-description: Procedural counterpart of the paper's ACL-synthetic set (15 train / 20 test).
+description: Procedural counterpart of the paper's ACL-synthetic set (15 train / 20 test; 5 val of ours).
 seed: 5136
-splits: {train: 15, test: 20}
+splits: {train: 15, val: 5, test: 20}
 scene:
   rooms_min: 1
   rooms_max: 4

@@ -68,6 +68,7 @@ import numpy as np
 from aclkit import fileio
 from aclkit.conventions import Intrinsics, PlanarPose, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
+from aclkit.recipe import SPLITS
 from aclkit.scene_format import SceneLayout, read_intrinsics, read_metadata, read_traversable_map
 from policy.camera_uncertainty.analysis_stats import (KINDS, OVERLAP_GATES, THRESHOLDS, named_rules, pct,
                                                       plot_histograms, summarise)
@@ -102,7 +103,7 @@ class AnalysisSettings:
 def test_scenes(datasets: Iterable[Path | str], split: str = "test") -> list[Path]:
     """Complete scenes of ``split`` (``manifest.json`` present) of the datasets, sorted by id.
 
-    The thresholds of the stop rules are chosen on the "train" split and reported on "test".
+    The thresholds of the stop rules are chosen on the "train" (or "val") split and reported on "test".
 
     A scene is also required to hold what the analysis reads: the scene model,
     the adapted relocaliser, the traversable map and the scan plan.
@@ -427,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paper-every", type=int, default=AnalysisSettings.paper_every,
                         help="also compute U_cu with the paper's configuration on every n-th sample (0: never)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
-    parser.add_argument("--split", default="test", help="scenes of this split (choose thresholds on 'train')")
+    parser.add_argument("--split", default="test", choices=list(SPLITS),
+                        help="scenes of this split (choose thresholds on 'train' or 'val', report on 'test')")
     parser.add_argument("--grid", action="store_true", help="also score the tuning grid of rules (rule_grid)")
     parser.add_argument("--tuning", type=Path, default=None,
                         help="stop_rule.json of the train-split run, copied into this one's as train_tuning")
