@@ -13,5 +13,7 @@ Modules:
 * ``report``: writes the report (HTML, Markdown, JSON and CSV) from ``report_results`` (the results folder
   loaded), ``report_metrics`` (its numbers and paired differences), ``report_tables``, ``report_findings``
   (its sentences: the gap to the paper, diagnostics, cost) and ``report_plots`` (matplotlib figures);
+* ``results_summary``: the committed form of an evaluation (``summary.json`` per stop rule and mode, the
+  report's Markdown);
 * ``cli``: ``make eval`` / ``aclkit eval``; ``oracle_scene``: a rule-made scene for the harness's own tests.
 """

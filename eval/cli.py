@@ -10,6 +10,13 @@ changing a setting recomputes only what it affects. ``--sparse`` also runs
 the named methods on the scenes' sparse variants (``eval.variants``; built
 once under ``--variants``, which takes the uncertainty stage's time again
 per scene).
+
+``--stop-rule ambiguity,paper`` (or ``both``: the default rule and the paper's) runs every method under
+each rule, each in its own folder ``OUT/<rule>/`` (results, run record, that rule's report), and writes
+``OUT/report.*`` with the rules side by side in Tables 1 and 2 (their paired difference per method). One
+rule writes into ``OUT`` itself, as before; a folder holds one rule only (a run with another rule into a
+folder that has results of one is refused, so no table ever mixes them). ``--summary-out DIR`` then writes
+the committed form (``eval.results_summary``): ``DIR/<mode>/<rule>/summary.json`` and the reports' Markdown.
 """
 
 from __future__ import annotations
@@ -48,17 +55,72 @@ def missing_scene_notes(data: Path, present: set[str]) -> list[str]:
                     for s, why in failed.items() if why]
 
 
+def parse_stop_rules(text: str | None) -> list[str]:
+    """``--stop-rule``: one rule, a comma list, or ``both`` (the environment's default rule and ``paper``), in the
+    order given (the first is the report's primary rule); [] for the default alone. Unknown rules: ValueError."""
+    from policy.agent.env import STOP_RULES, EnvConfig
+
+    if not text:
+        return []
+    default = EnvConfig().stop_rule
+    names = [default, "paper"] if text.strip() == "both" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in STOP_RULES]
+    if unknown:
+        raise ValueError(f"unknown stop rule(s) {', '.join(unknown)}; known: {', '.join(STOP_RULES)}, both")
+    return list(dict.fromkeys(names))
+
+
+def with_stop_rule(config, rule: str | None):
+    """``config`` running ``rule``: no override for the default rule, so its settings keys (and finished results)
+    are those of a run that named no rule."""
+    from policy.agent.env import EnvConfig
+
+    overrides = tuple((k, v) for k, v in config.env_overrides if k != "stop_rule")
+    if rule and rule != EnvConfig().stop_rule:
+        overrides += (("stop_rule", rule),)
+    return dataclasses.replace(config, env_overrides=overrides)
+
+
+def evaluate_rules(data: Path, methods: str, out: Path, config, rules: list[str], max_scenes: int | None = None,
+                   sparse: str = "", variants: Path | None = None, frames: bool = True,
+                   progress: bool = True) -> dict[str, Any]:
+    """``evaluate`` under each stop rule into ``out/<rule>/``, then the report with the rules side by side in
+    ``out``. Returns the run facts by rule and the combined report's paths."""
+    from eval.report import write_report
+
+    out = Path(out)
+    if (out / "results").is_dir() and any((out / "results").glob("*/*/*.jsonl")):
+        raise ValueError(f"{out} holds the results of a single-rule run: give several rules another --out "
+                         f"(each rule gets its own folder {out}/<rule>/)")
+    facts = {rule: evaluate(data, methods, out / rule, with_stop_rule(config, rule), max_scenes, sparse, variants,
+                            frames, progress) for rule in rules}
+    fileio.write_json(out / "run.json", {"stop_rules": rules, "folders": {rule: rule for rule in rules}})
+    paths = write_report(out, frames=frames, notes=facts[rules[0]].get("notes"),
+                         rules={rule: out / rule for rule in rules})
+    return {"rules": facts, "report": {k: str(v) for k, v in paths.items()},
+            "episodes_run": sum(f["episodes_run"] for f in facts.values()),
+            "units_skipped": sum(f["units_skipped"] for f in facts.values()),
+            "wall_s": sum(f["wall_s"] for f in facts.values()), "workers": facts[rules[0]]["workers"],
+            "ray_address": facts[rules[0]].get("ray_address")}
+
+
 def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int | None = None,
              sparse: str = "", variants: Path | None = None, frames: bool = True,
              progress: bool = True) -> dict[str, Any]:
     """The whole evaluation: run (or resume) every results file, then write the report. Returns run facts."""
     from eval import methods as M
-    from eval.protocol import EvalConfig, dataset_test_scenes, plan_units, run_units
+    from eval.protocol import EvalConfig, dataset_test_scenes, env_config, plan_units, results_stop_rules, run_units
     from eval.report import write_report
     from eval.variants import sparse_variant
 
     config = config or EvalConfig()
     data, out = Path(data), Path(out)
+    rule = env_config(config, "random").stop_rule
+    held = results_stop_rules(out / "results") - {rule}
+    if held:
+        raise ValueError(f"{out / 'results'} holds results of stop rule {', '.join(sorted(held))}, this run uses "
+                         f"{rule!r}: use another --out, or --stop-rule {','.join(sorted(held | {rule}))} into a "
+                         f"new folder (one folder per rule)")
     scenes = dataset_test_scenes(data, max_scenes)
     if not scenes:
         raise FormatError(data, "no test scene with uncertainty outputs (run `make dataset` with the 'uncertainty' "
@@ -97,6 +159,7 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     fileio.write_json(out / "run.json", facts)
     paths = write_report(out, frames=frames, notes=notes)
     facts["report"] = {k: str(v) for k, v in paths.items()}
+    facts["notes"] = notes
     return facts
 
 
@@ -161,7 +224,12 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--stop-rule", default=None,
                    help="the environment's stop rule, policy.agent.env.STOP_RULES (default: EnvConfig's, 'ambiguity'; "
-                        "'ambiguity-motion' also asks the next frame to agree with the action; 'paper': U_cu alone)")
+                        "'ambiguity-motion' also asks the next frame to agree with the action; 'paper': U_cu alone); "
+                        "a comma list, or 'both' (the default and 'paper'), runs each into OUT/<rule>/ and sets them "
+                        "side by side in OUT/report.html")
+    s.add_argument("--summary-out", default=None,
+                   help="also write the committed results there: <dir>/<mode>/<rule>/summary.json and the "
+                        "reports' Markdown (eval.results_summary), e.g. results/<dataset>")
     s.add_argument("--sparse", default="", help=f"methods also run on the sparse-stream variants ('default': "
                                                 f"{DEFAULT_SPARSE}; default: none)")
     s.add_argument("--variants", default=None, help="where sparse variants are built (default: "
@@ -173,20 +241,29 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
 def cmd_eval(args: argparse.Namespace) -> int:
     """Run the evaluation protocol on a dataset's test split and write the report."""
     from eval.protocol import EvalConfig
-    from eval.report import write_report
+    from eval.report import rule_folders, write_report
 
     out = Path(args.out) if args.out else default_out()
     try:
         if args.report_only:
-            paths = write_report(out, frames=not args.no_frames)
+            folders = rule_folders(out)
+            if len(folders) > 1:  # each rule's own report, then the one with the rules side by side
+                for folder in folders.values():
+                    write_report(folder, frames=not args.no_frames)
+            paths = write_report(out, frames=not args.no_frames, rules=folders or None)
             print(f"report: {paths['html']}")
-            return 0
-        overrides = (("stop_rule", args.stop_rule),) if args.stop_rule else ()
+            return _export(out, args.summary_out)
+        rules = parse_stop_rules(args.stop_rule)
         config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
-                            ray_address=args.ray_address, max_starts=args.starts, env_overrides=overrides)
+                            ray_address=args.ray_address, max_starts=args.starts)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
-        facts = evaluate(Path(args.data), args.methods, out, config, args.scenes, sparse,
-                         Path(args.variants) if args.variants else None, frames=not args.no_frames)
+        variants = Path(args.variants) if args.variants else None
+        if len(rules) > 1:
+            facts = evaluate_rules(Path(args.data), args.methods, out, config, rules, args.scenes, sparse, variants,
+                                   frames=not args.no_frames)
+        else:
+            facts = evaluate(Path(args.data), args.methods, out, with_stop_rule(config, rules[0] if rules else None),
+                             args.scenes, sparse, variants, frames=not args.no_frames)
     except (FormatError, ValueError) as e:
         log.error("%s", e)
         return 2
@@ -194,6 +271,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(f"{facts['episodes_run']} episodes run ({facts['units_skipped']} results files reused) in "
           f"{facts['wall_s']:.1f} s on {where}")
     print(f"report: {facts['report']['html']}")
+    return _export(out, args.summary_out)
+
+
+def _export(out: Path, summary_out: str | None) -> int:
+    """``--summary-out``: the committed summaries and Markdown of the evaluation in ``out``."""
+    from eval.results_summary import export_results
+
+    if not summary_out:
+        return 0
+    try:
+        written = export_results(out, Path(summary_out))
+    except (FormatError, ValueError) as e:
+        log.error("%s", e)
+        return 2
+    for path in written:
+        if path.name == "summary.json":
+            print(f"summary: {path}")
     return 0
 
 

@@ -227,11 +227,14 @@ def read_results(path: Path | str) -> tuple[dict[str, Any], list[Episode]]:
 
 
 def paired_difference(a: Iterable[Episode], b: Iterable[Episode], resamples: int = 10_000,
-                      seed: int = 0) -> dict[str, Any] | None:
+                      seed: int = 0, outcome: str = "success") -> dict[str, Any] | None:
     """Fine-scale accuracy of ``a`` minus ``b`` (points) over the starts both ran, with a paired bootstrap 95 %
-    interval: the starts are resampled together, so the hardness they share cancels. None: no common start."""
-    sa = {(e.scene, e.start_index): float(e.success) for e in a}
-    sb = {(e.scene, e.start_index): float(e.success) for e in b}
+    interval: the starts are resampled together, so the hardness they share cancels. None: no common start.
+    ``outcome="coarse_success"``: the same at the coarse thresholds."""
+    if outcome not in ("success", "coarse_success"):
+        raise ValueError(f"outcome must be 'success' or 'coarse_success', got {outcome!r}")
+    sa = {(e.scene, e.start_index): float(getattr(e, outcome)) for e in a}
+    sb = {(e.scene, e.start_index): float(getattr(e, outcome)) for e in b}
     keys = sorted(sa.keys() & sb.keys())
     if not keys:
         return None
@@ -242,6 +245,19 @@ def paired_difference(a: Iterable[Episode], b: Iterable[Episode], resamples: int
     lo, hi = np.percentile(means, [2.5, 97.5])
     return {"starts": len(keys), "difference": 100.0 * float(d.mean()), "ci95": [100.0 * lo, 100.0 * hi],
             "resamples": resamples, "seed": seed}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> list[float] | None:
+    """The Wilson score 95 % interval of an accuracy of ``successes`` in ``n`` episodes, in percent (None: n = 0).
+
+    Unlike the normal approximation it stays inside [0, 100] and is not empty at 0 % or 100 %; it treats the
+    episodes as independent draws (starts of one scene share its hardness, so it is if anything narrow)."""
+    if n <= 0:
+        return None
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)]
 
 
 def summarise(episodes: Iterable[Episode], limit: int | None = None) -> dict[str, Any]:
@@ -276,6 +292,9 @@ def summarise(episodes: Iterable[Episode], limit: int | None = None) -> dict[str
         # Binomial standard error of the accuracy, so a small test set's numbers carry their spread.
         p = len(fine) / n
         out["accuracy_se"] = 100.0 * math.sqrt(p * (1 - p) / n)
+    if n:  # the 95 % interval of each accuracy (Wilson score), also under a smaller step limit
+        out["accuracy_ci95"] = wilson_interval(len(fine), n)
+        out["coarse_accuracy_ci95"] = wilson_interval(len(coarse), n)
     return out
 
 

@@ -19,6 +19,10 @@ Layout of ``out``::
     results/.parts/...                        finished chunks of unfinished files (resume points)
     run.json                                  the last run: settings, wall time, workers
 
+One folder holds one stop rule (the header's ``stop_rule``; ``results_stop_rules``): ``eval.cli`` runs
+several rules each in its own folder ``<out>/<rule>/``. The rule is part of every settings key (the
+environment's settings), so a results file is never reused under another rule.
+
 A results file is written atomically once all its episodes are done; a rerun
 skips files whose settings key (method settings, environment settings, the
 protocol's settings, the scene's uncertainty files, the starts) matches and
@@ -42,7 +46,6 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from aclkit import fileio
 from aclkit.executor import ExecutorConfig, run_tasks
@@ -350,7 +353,8 @@ def run_units(units: list[Unit], config: EvalConfig, results_dir: Path, progress
         for part in unit_parts[id(u)]:
             episodes += read_results(part)[1]
         write_results(u.path, {"settings_key": u.key, "stream": u.stream, "method": u.method, "scene": u.scene_id,
-                               "scene_dir": str(u.scene_dir), "protocol": _jsonable(dataclasses.asdict(config))},
+                               "scene_dir": str(u.scene_dir), "stop_rule": env_config(config, u.method).stop_rule,
+                               "protocol": _jsonable(dataclasses.asdict(config))},
                       episodes)
         shutil.rmtree(parts_dir / u.stream / _safe(u.method) / u.scene_id, ignore_errors=True)
     return {"wall_s": wall, "workers": workers, "ray_address": ray_address, "episodes_run": total, "units_run": len(todo),
@@ -359,6 +363,19 @@ def run_units(units: list[Unit], config: EvalConfig, results_dir: Path, progress
 
 def _jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
+
+
+def results_stop_rules(results_dir: Path) -> set[str]:
+    """The stop rules of the finished results files under ``results_dir`` (empty: none yet)."""
+    from eval.report_results import header_stop_rule
+
+    rules = set()
+    for path in Path(results_dir).glob("*/*/*.jsonl"):
+        try:
+            rules.add(header_stop_rule(read_header(path)))
+        except FormatError:
+            continue  # a damaged file is redone by the run anyway
+    return rules
 
 
 def dataset_test_scenes(data_dir: Path, max_scenes: int | None = None) -> list[tuple[str, Path]]:

@@ -10,7 +10,7 @@ import numpy as np
 
 from eval import methods as M
 from eval.report_metrics import TAIL_STEPS, WALL_LOOP_STEPS, false_stop_kinds
-from eval.report_results import Results, label, paper_key
+from eval.report_results import Results, headline_learned, is_sampled, label, paper_key
 from eval.report_tables import fmt
 
 
@@ -130,6 +130,8 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
     out = []
     for m, r in dense.items():
         key = paper_key(m)
+        if is_sampled(m):
+            continue  # the paper's rows act on the most likely action: only those rows are set beside it
         if key in M.PAPER_FINE:
             p = M.PAPER_FINE[key][0]
             out.append(f"{label(m)}: {fmt(r['accuracy'])}% at 5 cm / 5° (paper {p:.2f}%, "
@@ -152,16 +154,19 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
         lo = min(d["accuracy"] for d in desc)
         out.append(f"Shape: descent baselines {'all above' if lo > nm['accuracy'] else 'NOT all above'} "
                    f"No-movement ({lo:.2f}% lowest vs {nm['accuracy']:.2f}%).")
-    learned = [r["accuracy"] for m, r in dense.items() if M.is_learned(m)]
+    headline = headline_learned(list(dense))
     baselines = [r["accuracy"] for m, r in dense.items() if not M.is_learned(m)]
-    if learned and baselines:
-        best, best_base = max(learned), max(baselines)
+    if headline and baselines:
+        best, best_base = dense[headline]["accuracy"], max(baselines)
         paired = metrics.get("learned_vs_best_baseline")
         interval = (f"; paired bootstrap over {paired['starts']} starts, 95% interval "
                     f"[{paired['ci95'][0]:+.1f}, {paired['ci95'][1]:+.1f}]" if paired else "")
-        out.append(f"Shape: the learned policy is {'best' if best > best_base else 'NOT best'} "
+        how = "sampled actions: no most-likely-action row in this report" if is_sampled(headline) else \
+            "its most likely action, as the paper acts"
+        out.append(f"Shape: the learned policy ({label(headline)}, {how}) is "
+                   f"{'best' if best > best_base else 'NOT best'} "
                    f"({best:.2f}% vs the best baseline's {best_base:.2f}%: {best - best_base:+.2f} points"
                    f"{interval}; our goal is +20).")
-    elif learned:
+    elif headline:
         out.append("Shape: no baseline in this report, so the learned policy's rank is not judged.")
     return out

@@ -1,5 +1,6 @@
 """The report's numbers: per stream x method (overall, per scene, curves), how episodes ended, wall pushing,
-false stops, and the paired differences (learned vs the best baseline, sparse vs dense)."""
+false stops, and the paired differences (learned vs the best baseline, sparse vs dense, one stop rule vs
+another)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Any
 
 from eval import methods as M
 from eval.episodes import Episode, accuracy_curve, paired_difference, summarise
-from eval.report_results import Results, label
+from eval.report_results import Results, headline_learned, label
 
 
 def compute_metrics(res: Results, max_steps: int) -> dict[str, Any]:
@@ -46,16 +47,37 @@ def dense_vs_sparse(res: Results, max_steps: int) -> list[dict[str, Any]]:
 
 
 def learned_vs_best_baseline(res: Results, overall: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """The best learned policy against the best baseline on the dense stream, paired over their common starts."""
+    """The headline learned row (``headline_learned``: the full policy's most likely action, as the paper acts)
+    against the best baseline on the dense stream, paired over their common starts."""
     dense = [r for r in overall if r["stream"] == "dense" and r["accuracy"] is not None]
-    learned = [r for r in dense if M.is_learned(r["method"])]
+    a = headline_learned([r["method"] for r in dense])
     baselines = [r for r in dense if not M.is_learned(r["method"])]
-    if not learned or not baselines:
+    if a is None or not baselines:
         return None
-    a = max(learned, key=lambda r: r["accuracy"])["method"]
     b = max(baselines, key=lambda r: r["accuracy"])["method"]
     paired = paired_difference(res.episodes[("dense", a)], res.episodes[("dense", b)])
     return {"learned": a, "baseline": b, **paired} if paired else None
+
+
+def rule_differences(by_rule: dict[str, Results], primary: str) -> dict[str, dict[str, dict[str, Any]]]:
+    """Each other stop rule against ``primary``, per method run under both on the dense stream: the paired
+    difference (other rule minus primary, points) over their common starts, at 5 cm / 5° (``fine``) and
+    20 cm / 90° (``coarse``). The same starts and seeds under both rules: only the stop decision differs."""
+    base = by_rule[primary]
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for rule, res in by_rule.items():
+        if rule == primary:
+            continue
+        rows = {}
+        for method in res.methods("dense"):
+            if ("dense", method) not in base.episodes:
+                continue
+            a, b = res.episodes[("dense", method)], base.episodes[("dense", method)]
+            fine = paired_difference(a, b)
+            if fine:
+                rows[method] = {"fine": fine, "coarse": paired_difference(a, b, outcome="coarse_success")}
+        out[rule] = rows
+    return out
 
 
 def outcomes(eps: list[Episode]) -> dict[str, int]:

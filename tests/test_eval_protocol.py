@@ -307,6 +307,48 @@ def test_cli_writes_the_report_and_metrics(dataset, tmp_path):
     assert len(history) == 1 and history[0]["episodes_run"] == 3
 
 
+def test_cli_runs_both_stop_rules_into_their_own_folders_and_writes_the_summaries(dataset, scene, tmp_path):
+    """``--stop-rule both``: the default rule and the paper's, each in OUT/<rule>/ with its own settings keys, the
+    report with both side by side in OUT, the committed summaries with --summary-out; a run with another rule
+    into a folder that holds one is refused; naming the default rule keeps the default's settings keys."""
+    from eval.cli import main, parse_stop_rules, with_stop_rule
+    from eval.results_summary import read_summary
+
+    assert parse_stop_rules("both") == ["ambiguity", "paper"] and parse_stop_rules(None) == []
+    with pytest.raises(ValueError, match="unknown stop rule"):
+        parse_stop_rules("paper,magic")
+    plain = P.plan_units({"dense": [scene]}, ["random"], P.EvalConfig(), tmp_path / "k")
+    named = P.plan_units({"dense": [scene]}, ["random"], with_stop_rule(P.EvalConfig(), "ambiguity"), tmp_path / "k")
+    paper = P.plan_units({"dense": [scene]}, ["random"], with_stop_rule(P.EvalConfig(), "paper"), tmp_path / "k")
+    assert plain[0].key == named[0].key != paper[0].key
+
+    out, dest = tmp_path / "both", tmp_path / "results" / "oracle"
+    args = ["--data", str(dataset), "--methods", "random,no-movement", "--starts", "3", "--workers", "1",
+            "--max-steps", "10", "--no-frames"]
+    assert main(args + ["--out", str(out), "--stop-rule", "both", "--summary-out", str(dest)]) == 0
+    keys = {}
+    for rule in ("ambiguity", "paper"):
+        head = json.loads((out / rule / "results" / "dense" / "random" / f"{scene[0]}.jsonl").open().readline())
+        assert head["stop_rule"] == rule and (out / rule / "report.html").is_file()
+        keys[rule] = head["settings_key"]
+        s = read_summary(dest / "cached" / rule / "summary.json")
+        assert s["stop_rule"] == rule and s["methods"]["random"]["episodes"] == 3
+        assert (dest / "cached" / rule / "report.md").is_file()
+    assert keys["ambiguity"] != keys["paper"] and not (out / "results").exists()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["stop_rules"] == ["ambiguity", "paper"] and "paper" in metrics["rule_differences"]
+    assert (dest / "cached" / "report.md").is_file()
+    # A rerun reuses every file; --report-only rewrites the reports from the rule folders.
+    assert main(args + ["--out", str(out), "--stop-rule", "both"]) == 0
+    assert json.loads((out / "paper" / "run.json").read_text())["episodes_run"] == 0
+    assert main(["--out", str(out), "--report-only", "--no-frames"]) == 0
+    # One folder, one rule: another rule into a folder with results, or several into a single-rule folder, stop.
+    assert main(args + ["--out", str(out / "ambiguity"), "--stop-rule", "paper"]) == 2
+    assert main(args + ["--out", str(out / "ambiguity"), "--stop-rule", "paper,ambiguity"]) == 2
+    assert json.loads((out / "ambiguity" / "results" / "dense" / "random" / f"{scene[0]}.jsonl").open().readline()
+                      )["settings_key"] == keys["ambiguity"]  # untouched
+
+
 def test_an_exported_policy_runs_as_a_method(scene, tmp_path):
     """The learned-policy path end to end with an untrained network (the shipped checkpoint may not exist yet):
     the environment gets the policy's observation settings and the episode is the policy's."""

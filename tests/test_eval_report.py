@@ -30,43 +30,85 @@ def _browser(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
+RULES = ("ambiguity", "paper")  # the default rule (primary) and the paper's
+METHODS = ["no-movement", "scene-descent", "random"]
+# Copies of Random's episodes under long unknown names (their labels are the names): a report as wide as one
+# with every baseline and several policies both ways, for the layout checks.
+WIDE = [f"{prefix}policy-with-a-rather-long-name-for-the-layout-check-{i}"
+        for i in range(4) for prefix in ("learned:", "learned-sampled:")]
+
+
+def _copy_as(results: Path, src: str, names: list[str]) -> None:
+    from eval.episodes import read_results, write_results
+
+    for path in sorted((results / "dense" / src).glob("*.jsonl")):
+        head, eps = read_results(path)
+        for name in names:
+            for e in eps:
+                e.method = name
+            write_results(results / "dense" / P._safe(name) / path.name, {**head, "method": name}, eps)
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory) -> Path:
+    """``out/<rule>/`` for each of RULES (that rule's results and, for the primary, its own report) and ``out``'s
+    report with both rules side by side: the layout of ``eval.cli --stop-rule ambiguity,paper``."""
+    from eval.cli import with_stop_rule
+
     root = tmp_path_factory.mktemp("report")
     data = build_oracle_dataset(root / "data", scenes=1, test_starts=4)
     out = root / "out"
-    config = P.EvalConfig(workers=1, max_steps=25)
-    units = P.plan_units({"dense": P.dataset_test_scenes(data)}, ["no-movement", "scene-descent", "random"],
-                         config, out / "results")
-    P.run_units(units, config, out / "results", progress=False)
-    write_report(out, frames=True)
+    for rule in RULES:
+        config = with_stop_rule(P.EvalConfig(workers=1, max_steps=25), rule)
+        results = out / rule / "results"
+        units = P.plan_units({"dense": P.dataset_test_scenes(data)}, METHODS, config, results)
+        P.run_units(units, config, results, progress=False)
+        _copy_as(results, "random", WIDE)
+    write_report(out / RULES[0], frames=True)
+    write_report(out, frames=True, rules={rule: out / rule for rule in RULES})
     return out
 
 
 def test_report_is_self_contained(report):
-    text = (report / "report.html").read_text()
-    refs = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']+)', text)
-    assert refs and all(r.startswith("data:image/png;base64,") for r in refs), [r[:40] for r in refs]
-    md = (report / "report.md").read_text()
-    for pic in re.findall(r"\]\((figures/[^)]+)\)", md):
-        assert (report / pic).is_file(), pic
+    for folder in (report, report / RULES[0]):
+        text = (folder / "report.html").read_text()
+        refs = re.findall(r'(?:src|href)\s*=\s*["\']([^"\']+)', text)
+        assert refs and all(r.startswith("data:image/png;base64,") for r in refs), [r[:40] for r in refs]
+        md = (folder / "report.md").read_text()
+        for pic in re.findall(r"\]\((figures/[^)]+)\)", md):
+            assert (folder / pic).is_file(), pic
 
 
-def test_report_renders_in_headless_chromium(report, tmp_path):
-    page = (report / "report.html").resolve().as_uri()
-    dom = _browser("--dump-dom", page)
+def _rendered(page: Path) -> tuple[str, str]:
+    """(the page's body tag after its load handler ran, the whole DOM) at a 1280 px wide window."""
+    dom = _browser("--window-size=1280,2000", "--dump-dom", page.resolve().as_uri())
     assert dom.returncode == 0, dom.stderr[-2000:]
     body = re.search(r"<body[^>]*>", dom.stdout)
     assert body, dom.stdout[:500]
-    images = re.search(r'data-images="(\d+)/(\d+)"', body.group(0))
-    assert images, body.group(0)  # the page's load handler ran
-    ok, total = int(images.group(1)), int(images.group(2))
-    assert total >= 3 and ok == total  # curve, trajectories, frames: every picture decoded
-    assert int(re.search(r'data-tables="(\d+)"', body.group(0)).group(1)) >= 4
-    assert "Fine-scale accuracy" in dom.stdout and "Scene-descent" in dom.stdout
+    return body.group(0), dom.stdout
 
+
+def test_report_renders_in_headless_chromium_without_horizontal_scrolling(report, tmp_path):
+    doms = {}
+    for page in (report / "report.html", report / RULES[0] / "report.html"):
+        body, dom = doms[page] = _rendered(page)
+        images = re.search(r'data-images="(\d+)/(\d+)"', body)
+        assert images, body  # the page's load handler ran
+        ok, total = int(images.group(1)), int(images.group(2))
+        assert total >= 3 and ok == total  # curve, trajectories, frames: every picture decoded
+        assert int(re.search(r'data-tables="(\d+)"', body).group(1)) >= 4
+        assert "Fine-scale accuracy" in dom and "Scene-descent" in dom and WIDE[-1] in dom
+        # 11 methods, long unbreakable labels, two rules side by side: still no horizontal scrolling at 1280 px.
+        client = int(re.search(r'data-client-width="(\d+)"', body).group(1))
+        width = int(re.search(r'data-scroll-width="(\d+)"', body).group(1))
+        assert client == 1280 and width <= 1280, (page, width)
+    both = doms[report / "report.html"][1]  # the two rules over their columns, and their difference
+    assert "stop rule 'ambiguity'" in both and "stop rule 'paper'" in both and "'paper' − 'ambiguity'" in both
+    assert "stop rule 'paper'" not in doms[report / RULES[0] / "report.html"][1]
+
+    page = (report / "report.html").resolve().as_uri()
     shot = tmp_path / "shot.png"
-    r = _browser(f"--screenshot={shot}", "--window-size=1200,1600", page)
+    r = _browser(f"--screenshot={shot}", "--window-size=1280,1600", page)
     assert r.returncode == 0 and shot.is_file(), r.stderr[-2000:]
     import matplotlib.image as mpimg
 
@@ -246,3 +288,128 @@ def test_dense_vs_sparse_compares_the_same_starts():
     assert dense_row[:3] == ["Dense", "Random", "100.00"] and dense_row[6] == "10" and dense_row[7] == ""
     assert sparse_row[2] == "80.00" and sparse_row[7].startswith("-20.0 [")
     assert compute_metrics(Results(), 5)["dense_vs_sparse"] == []  # no sparse run: no table
+
+
+def test_table_1_sets_the_stop_rules_side_by_side_with_their_paired_difference(report):
+    import json
+
+    from eval.episodes import paired_difference, wilson_interval
+    from eval.report_results import load_results
+
+    metrics = json.loads((report / "metrics.json").read_text())
+    assert metrics["stop_rules"] == list(RULES) and metrics["primary_stop_rule"] == "ambiguity"
+    table = metrics["tables"]["Fine-scale accuracy, 5 cm / 5°"]
+    assert table["header"][:7] == ["Method", "ambiguity: Acc (%)", "ambiguity: 95% CI", "ambiguity: #steps",
+                                   "paper: Acc (%)", "paper: 95% CI", "paper: #steps"]
+    assert table["header"][7] == "paper − ambiguity (points) [95% CI]"
+    res = {rule: load_results(report / rule / "results") for rule in RULES}
+    assert [r.stop_rule for r in res.values()] == list(RULES)
+    assert len(table["rows"]) == len(METHODS) + len(WIDE)  # every method, under both rules
+    row = next(r for r in table["rows"] if r[0] == "Scene-descent")
+    for rule, col in zip(RULES, (1, 4)):
+        eps = res[rule].episodes[("dense", "scene-descent")]
+        ok = sum(e.success for e in eps)
+        assert row[col] == f"{100 * ok / len(eps):.2f}"
+        lo, hi = wilson_interval(ok, len(eps))
+        assert row[col + 1] == f"[{lo:.1f}, {hi:.1f}]"
+    d = paired_difference(res["paper"].episodes[("dense", "scene-descent")],
+                          res["ambiguity"].episodes[("dense", "scene-descent")])
+    assert row[7] == f"{d['difference']:+.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
+    assert metrics["rule_differences"]["paper"]["scene-descent"]["fine"]["difference"] == d["difference"]
+    # The same starts and seeds under both rules, in separate folders with separate settings keys.
+    heads = {rule: [h for h in r.headers if h["method"] == "random"][0] for rule, r in res.items()}
+    assert heads["ambiguity"]["stop_rule"] == "ambiguity" and heads["paper"]["stop_rule"] == "paper"
+    assert heads["ambiguity"]["settings_key"] != heads["paper"]["settings_key"]
+    assert [e.seed for e in res["ambiguity"].episodes[("dense", "random")]] == \
+        [e.seed for e in res["paper"].episodes[("dense", "random")]]
+
+
+def test_the_report_reads_like_a_results_section(report):
+    """Table 1 and the accuracy curve first, then the diagnostics in their own sections, the pictures last."""
+    md = (report / "report.md").read_text()
+    heads = [line for line in md.splitlines() if line.startswith("#")]
+    order = ["## Results", "### Table 1. Fine-scale accuracy", "### Figure 1. Accuracy against the maximum step",
+             "### Table 2. Coarse-scale accuracy", "### Where we stand against the paper", "## Diagnostics",
+             "### How the episodes ended", "### Behaviour", "### Per scene", "### Cost", "### Protocol notes",
+             "## Example episodes", "### oracle-test-00"]
+    at = [next(i for i, h in enumerate(heads) if h.startswith(o)) for o in order]
+    assert at == sorted(at), heads
+    assert md.index("![curve](figures/curve.png)") < md.index("## Diagnostics")
+    # The per-scene table is cut into tables of a few methods each (a page 1280 px wide holds them).
+    per_scene = md[md.index("### Per scene"):md.index("### Cost")]
+    assert per_scene.count("| Scene | Start distance (m) |") == 3
+
+
+def test_the_most_likely_action_is_the_headline_learned_row():
+    from eval.episodes import Episode, StepRecord
+    from eval.report_metrics import compute_metrics
+    from eval.report_results import Results, headline_learned, method_order
+    from eval.report_tables import main_tables, paper_cells
+    from eval import methods as M
+
+    def episode(method, start, ok):
+        step = StepRecord(step=0, pose=(0.0, 0.0, 0.0), estimate=(0.0, 0.0, 0.0), error_deg=0.0,
+                          error_cm=0.0 if ok else 50.0, success=ok, coarse_success=ok, cu_deg=1.0, cu_cm=1.0,
+                          confident=True)
+        return Episode(method, "s", start, 0, [step], "stop-rule")
+
+    greedy, sampled = "learned:x.zip", "learned-sampled:x.zip"
+    assert method_order("random") < method_order(greedy) < method_order(sampled)
+    assert headline_learned([sampled, "random", greedy]) == greedy  # by name, not by the better number
+    assert headline_learned([sampled]) == sampled and headline_learned(["random"]) is None
+    res = Results()
+    res.episodes[("dense", "random")] = [episode("random", i, i < 5) for i in range(10)]
+    res.episodes[("dense", greedy)] = [episode(greedy, i, i < 6) for i in range(10)]
+    res.episodes[("dense", sampled)] = [episode(sampled, i, i < 9) for i in range(10)]  # the better row
+    metrics = compute_metrics(res, max_steps=5)
+    assert metrics["learned_vs_best_baseline"]["learned"] == greedy
+    assert metrics["learned_vs_best_baseline"]["difference"] == pytest.approx(10.0)
+    rows = main_tables(metrics)["Fine-scale accuracy, 5 cm / 5°"]["rows"]
+    assert [r[0] for r in rows] == ["Random", greedy, sampled]
+    assert paper_cells(M.PAPER_FINE, sampled) == ("", "")  # the paper's numbers stand beside the greedy row only
+
+
+def test_the_wilson_interval():
+    from eval.episodes import wilson_interval
+
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(40.38, abs=0.01) and hi == pytest.approx(59.62, abs=0.01)
+    assert wilson_interval(0, 4)[0] == 0.0 and wilson_interval(4, 4)[1] == pytest.approx(100.0)
+    assert 0 < wilson_interval(0, 4)[1] < 60 and wilson_interval(0, 0) is None
+
+
+def test_the_committed_summary_of_a_fixture_evaluation(report, tmp_path):
+    """``export_results``: summary.json per stop rule and mode, with the schema, numbers equal to the episodes'
+    and the paired difference from the other rule; the reports' Markdown with the accuracy curves only."""
+    from eval.episodes import paired_difference, summarise, wilson_interval
+    from eval.report_results import load_results
+    from eval.results_summary import export_results, read_summary
+
+    dest = tmp_path / "results" / "oracle"
+    written = export_results(report, dest)
+    assert dest / "cached" / "ambiguity" / "summary.json" in written and (dest / "cached" / "report.md").is_file()
+    res = {rule: load_results(report / rule / "results") for rule in RULES}
+    for rule in RULES:
+        s = read_summary(dest / "cached" / rule / "summary.json")
+        assert (s["stop_rule"], s["mode"], s["dataset"], s["split"]) == (rule, "cached", "data", "test")
+        assert s["scenes"] == ["oracle-test-00"] and s["starts_per_scene"] == 4 and s["ci95_method"] == "wilson"
+        assert len(s["settings_key"]) == 16 and s["date"].endswith("Z") and "git" in s
+        assert list(s["methods"])[:3] == METHODS and s["headline_learned"] == WIDE[0]
+        assert s["methods"][WIDE[0]]["headline"] and s["methods"][WIDE[1]]["acts"] == "sampled"
+        for method, row in s["methods"].items():
+            eps = res[rule].episodes[("dense", method)]
+            m = summarise(eps)
+            assert row["episodes"] == 4 and row["acc_5cm_5deg"] == pytest.approx(m["accuracy"])
+            assert row["acc_20cm_90deg"] == pytest.approx(m["coarse_accuracy"])
+            assert row["mean_steps"] == (None if m["steps"] is None else pytest.approx(m["steps"]))
+            assert row["ci95"] == pytest.approx(wilson_interval(sum(e.success for e in eps), 4), abs=1e-4)
+        other = RULES[1 - RULES.index(rule)]
+        d = paired_difference(res[rule].episodes[("dense", "random")], res[other].episodes[("dense", "random")])
+        assert s["versus_stop_rules"][other]["random"]["difference"] == pytest.approx(d["difference"], abs=1e-4)
+    # The fixture wrote the primary rule's own report (the command line writes every rule's) and the combined one.
+    assert not (dest / "cached" / "paper" / "report.md").exists()
+    for folder in (dest / "cached" / "ambiguity", dest / "cached"):
+        md = (folder / "report.md").read_text()
+        assert "![curve](figures/curve.png)" in md and (folder / "figures" / "curve.png").is_file()
+        assert "trajectories-oracle-test-00.png`: in the full report, not committed" in md
+    assert sorted(p.name for p in (dest / "cached" / "figures").iterdir()) == ["curve-paper.png", "curve.png"]
