@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from aclkit import fileio
+from aclkit.recipe import SPLITS
 from aclkit.fileio import FormatError
 from aclkit.scene_format import read_build_failure
 
@@ -42,13 +43,13 @@ def default_out() -> Path:
     return Path("reports") / time.strftime("%Y-%m-%d")
 
 
-def missing_scene_notes(data: Path, present: set[str]) -> list[str]:
-    """Report notes on the test scenes of ``data`` not in ``present``, and why a failed build stopped."""
-    split = list((fileio.read_yaml(data / "splits.yaml") or {}).get("test") or [])
+def missing_scene_notes(data: Path, present: set[str], split_name: str = "test") -> list[str]:
+    """Report notes on the ``split_name`` scenes of ``data`` not in ``present``, and why a failed build stopped."""
+    split = list((fileio.read_yaml(data / "splits.yaml") or {}).get(split_name) or [])
     skipped = [s for s in split if s not in present]
     if not skipped:
         return []
-    notes = [f"{len(skipped)} of the {len(split)} test scenes of {data} have no uncertainty outputs yet and "
+    notes = [f"{len(skipped)} of the {len(split)} {split_name} scenes of {data} have no uncertainty outputs yet and "
              f"are not in this report: {', '.join(skipped)}."]
     failed = {s: read_build_failure(data / "scenes" / s) for s in skipped}
     return notes + [f"The build of {s} failed at {why} (its partial folder waits for a rerun)."
@@ -109,7 +110,7 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
              progress: bool = True) -> dict[str, Any]:
     """The whole evaluation: run (or resume) every results file, then write the report. Returns run facts."""
     from eval import methods as M
-    from eval.protocol import EvalConfig, dataset_test_scenes, env_config, plan_units, results_stop_rules, run_units
+    from eval.protocol import EvalConfig, dataset_scenes, env_config, plan_units, results_stop_rules, run_units
     from eval.report import write_report
     from eval.variants import sparse_variant
 
@@ -121,10 +122,10 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
         raise ValueError(f"{out / 'results'} holds results of stop rule {', '.join(sorted(held))}, this run uses "
                          f"{rule!r}: use another --out, or --stop-rule {','.join(sorted(held | {rule}))} into a "
                          f"new folder (one folder per rule)")
-    scenes = dataset_test_scenes(data, max_scenes)
+    scenes = dataset_scenes(data, config.split, max_scenes)
     if not scenes:
-        raise FormatError(data, "no test scene with uncertainty outputs (run `make dataset` with the 'uncertainty' "
-                                "stage first)")
+        raise FormatError(data, f"no {config.split} scene with uncertainty outputs (run `make dataset` with the "
+                                f"'uncertainty' stage first)")
     names = M.expand(methods)
     if not names:
         raise ValueError("no method to evaluate")
@@ -135,7 +136,7 @@ def evaluate(data: Path, methods: str, out: Path, config=None, max_scenes: int |
     variant_s = 0.0
     notes = []
     if not max_scenes:
-        notes += missing_scene_notes(data, {sid for sid, _ in scenes})
+        notes += missing_scene_notes(data, {sid for sid, _ in scenes}, config.split)
     notes += built_unlike_default(scenes)
     if sparse_names:
         root = Path(variants) if variants else Path("reports") / ".variants" / data.resolve().name
@@ -212,7 +213,9 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
                         "camera-descent-t2, scene-descent, random, markov, active-markov, learned:<name>, "
                         "learned-sampled:<name>")
     s.add_argument("--out", default=None, help="report folder (default: reports/<date>)")
-    s.add_argument("--scenes", type=int, default=None, help="only the first N test scenes")
+    s.add_argument("--split", choices=list(SPLITS), default="test",
+                   help="the split evaluated (default test: final numbers only; tune on val)")
+    s.add_argument("--scenes", type=int, default=None, help="only the first N scenes of the split")
     s.add_argument("--starts", type=int, default=None, help="only the first N stored test starts per scene")
     s.add_argument("--workers", type=int, default=0, help="processes (default 0: one per core; 1: in this process)")
     s.add_argument("--ray-address", default=None,
@@ -255,7 +258,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             return _export(out, args.summary_out)
         rules = parse_stop_rules(args.stop_rule)
         config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
-                            ray_address=args.ray_address, max_starts=args.starts)
+                            ray_address=args.ray_address, max_starts=args.starts, split=args.split)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
         variants = Path(args.variants) if args.variants else None
         if len(rules) > 1:

@@ -51,6 +51,7 @@ from aclkit import fileio
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.conventions import PlanarPose, planar_from_world_from_cam, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
+from aclkit.recipe import SPLITS
 from aclkit.scene_format import SceneLayout
 from eval import methods as M
 from eval.episodes import Episode, StepRecord, Thresholds, read_header, read_results, write_results
@@ -71,6 +72,7 @@ class EvalConfig:
     ray_address: str | None = None  # a Ray cluster (else RAY_ADDRESS, if set): one Ray task per chunk
     chunk_episodes: int = 10  # episodes per work item (each finished item is a resume point)
     max_starts: int | None = None  # only the first N stored test starts per scene (quick runs)
+    split: str = "test"  # the dataset split evaluated: "val" while tuning, "test" for final numbers only
     thresholds: Thresholds = field(default_factory=Thresholds)
     env_overrides: tuple[tuple[str, Any], ...] = ()  # extra EnvConfig fields by name, e.g. (("sigma_yaw_deg", 0),)
 
@@ -81,6 +83,8 @@ class EvalConfig:
             raise ValueError("EvalConfig: max_steps and chunk_episodes must be >= 1, workers >= 0")
         if self.max_starts is not None and self.max_starts < 1:
             raise ValueError(f"EvalConfig.max_starts must be >= 1, got {self.max_starts}")
+        if self.split not in SPLITS:
+            raise ValueError(f"EvalConfig.split must be one of {SPLITS}, got {self.split!r}")
 
 
 def episode_seed(seed: int, scene_id: str, start_index: int) -> int:
@@ -283,7 +287,8 @@ def plan_units(scenes: dict[str, list[tuple[str, Path]]], methods: Sequence[str]
                 env_cfg = env_config(config, method)
                 record = {"method": described[method], "env": dataclasses.asdict(env_cfg),
                           "protocol": {k: v for k, v in dataclasses.asdict(config).items()
-                                       if k not in ("workers", "ray_address", "chunk_episodes", "max_starts")},
+                                       if k not in ("workers", "ray_address", "chunk_episodes", "max_starts",
+                                                    "split")},
                           "scene": fp, "starts": [[round(p.x, 6), round(p.y, 6), round(p.yaw, 6)] for p in starts]}
                 units.append(Unit(stream, method, Path(scene_dir), scene_id, starts, settings_key(record),
                                   results_dir / stream / _safe(method) / f"{scene_id}.jsonl"))
@@ -378,24 +383,27 @@ def results_stop_rules(results_dir: Path) -> set[str]:
     return rules
 
 
-def dataset_test_scenes(data_dir: Path, max_scenes: int | None = None) -> list[tuple[str, Path]]:
-    """(scene id, folder) of a dataset's test split that have their uncertainty outputs, in split order.
+def dataset_scenes(data_dir: Path, split: str = "test", max_scenes: int | None = None) -> list[tuple[str, Path]]:
+    """(scene id, folder) of a dataset's ``split`` that have their uncertainty outputs, in split order.
 
     Scenes of the split without ``uncertainty/lattice.npz`` or ``test_starts.txt`` are skipped with a warning
-    (the dataset's uncertainty stage has not run on them yet).
+    (the dataset's uncertainty stage has not run on them yet). A ``splits.yaml`` written before the
+    validation split has no ``val`` list: its val split is empty.
     """
     from aclkit.uncertainty_format import lattice_path
 
     splits = fileio.read_yaml(data_dir / "splits.yaml")
+    if not isinstance(splits, dict) or (split != "val" and split not in splits):
+        raise FormatError(data_dir / "splits.yaml", f"missing the {split!r} list")
     try:
-        ids = list(splits["test"] or [])
-    except (KeyError, TypeError) as e:
-        raise FormatError(data_dir / "splits.yaml", "missing the 'test' list") from e
+        ids = list(splits.get(split) or [])
+    except TypeError as e:
+        raise FormatError(data_dir / "splits.yaml", f"the {split!r} entry is not a list") from e
     out = []
     for sid in ids:
         d = data_dir / "scenes" / sid
         if not d.is_dir():
-            log.warning("%s: test scene folder missing, skipped", d)
+            log.warning("%s: %s scene folder missing, skipped", d, split)
             continue
         if not lattice_path(d).is_file() or not SceneLayout(d).test_starts.is_file():
             log.warning("%s: no uncertainty outputs (lattice / test starts) yet, skipped", d)

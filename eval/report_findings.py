@@ -18,7 +18,8 @@ def settings_summary(settings: dict[str, Any], res: Results) -> tuple[str, str]:
     th = settings.get("thresholds", {})
     n_scenes = len(res.scenes)
     per = sorted({len([e for e in eps if e.scene == s]) for eps in res.episodes.values() for s in res.scenes} - {0})
-    text = (f"{n_scenes} test scene(s), {'/'.join(map(str, per))} start(s) per scene, step limit "
+    text = (f"{n_scenes} {settings.get('split', 'test')} scene(s), {'/'.join(map(str, per))} start(s) per scene, "
+            f"step limit "
             f"{settings.get('max_steps')}, perception mode '{settings.get('mode')}', seed {settings.get('seed')}. "
             f"Success: the final estimate within {th.get('fine_cm')} cm / {th.get('fine_deg')}° of the truth "
             f"(coarse: {th.get('coarse_cm')} cm / {th.get('coarse_deg')}°); #steps is averaged over the "

@@ -123,7 +123,8 @@ def evaluation_summary(folder: Path, versus: dict[str, Results] | None = None) -
     keys = sorted(f"{h.get('stream')}/{h.get('method')}/{h.get('scene')}/{h.get('settings_key')}" for h in res.headers)
     max_steps = max(int(h.get("protocol", {}).get("max_steps", 100)) for h in res.headers)
     out: dict[str, Any] = {
-        "format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "dataset": dataset_name(res, run), "split": "test",
+        "format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "dataset": dataset_name(res, run),
+        "split": protocol.get("split", "test"),
         "stream": "dense", "scenes": scenes, "starts_per_scene": counts.pop() if len(counts) == 1 else per_scene,
         "stop_rule": res.stop_rule, "mode": protocol.get("mode"), "max_steps": protocol.get("max_steps"),
         "seed": protocol.get("seed"), "thresholds": protocol.get("thresholds"),

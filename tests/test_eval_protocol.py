@@ -5,11 +5,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from aclkit import fileio
 from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
 from aclkit.fileio import FormatError
 from eval import protocol as P
@@ -26,7 +28,7 @@ def dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def scene(dataset) -> tuple[str, Path]:
-    return P.dataset_test_scenes(dataset)[0]
+    return P.dataset_scenes(dataset)[0]
 
 
 def _run(methods, scene, out: Path, **cfg):
@@ -269,7 +271,31 @@ def test_bad_inputs_are_named(dataset, tmp_path):
     empty = tmp_path / "empty"
     (empty / "scenes").mkdir(parents=True)
     (empty / "splits.yaml").write_text("train: []\ntest: [gone]\n")
-    assert P.dataset_test_scenes(empty) == []
+    assert P.dataset_scenes(empty) == []
+    # A splits.yaml from before the validation split has an empty val split; another missing list is an error.
+    assert P.dataset_scenes(empty, "val") == []
+    (empty / "splits.yaml").write_text("train: []\n")
+    with pytest.raises(FormatError, match="missing the 'test' list"):
+        P.dataset_scenes(empty)
+    with pytest.raises(ValueError, match="split"):
+        P.EvalConfig(split="validation")
+
+
+def test_the_validation_split_is_evaluated_apart_from_test(dataset, tmp_path):
+    from eval.cli import main
+
+    data = dataset
+    splits = fileio.read_yaml(data / "splits.yaml")
+    moved = tmp_path / "val-data"
+    shutil.copytree(data, moved)
+    fileio.write_yaml(moved / "splits.yaml", {"train": [], "val": splits["test"], "test": []})
+    assert [sid for sid, _ in P.dataset_scenes(moved, "val")] == splits["test"]
+    out = tmp_path / "report"
+    assert main(["--data", str(moved), "--split", "val", "--methods", "no-movement", "--out", str(out),
+                 "--workers", "1", "--starts", "2", "--no-frames", "--stop-rule", "ambiguity"]) == 0
+    assert "val scene(s)" in (out / "report.md").read_text()
+    assert main(["--data", str(moved), "--methods", "no-movement", "--out", str(tmp_path / "r2"), "--workers", "1",
+                 "--no-frames", "--stop-rule", "ambiguity"]) == 2  # the test split is empty here
 
 
 # ------------------------------------------------------------------ command line

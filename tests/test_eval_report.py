@@ -61,7 +61,7 @@ def report(tmp_path_factory) -> Path:
     for rule in RULES:
         config = with_stop_rule(P.EvalConfig(workers=1, max_steps=25), rule)
         results = out / rule / "results"
-        units = P.plan_units({"dense": P.dataset_test_scenes(data)}, METHODS, config, results)
+        units = P.plan_units({"dense": P.dataset_scenes(data)}, METHODS, config, results)
         P.run_units(units, config, results, progress=False)
         _copy_as(results, "random", WIDE)
     write_report(out / RULES[0], frames=True)

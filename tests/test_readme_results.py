@@ -335,7 +335,7 @@ def summary_root(tmp_path_factory) -> Path:
     data = build_oracle_dataset(root / "data", scenes=1, test_starts=3)
     out = root / "out"
     config = P.EvalConfig(workers=1, max_steps=10)
-    units = P.plan_units({"dense": P.dataset_test_scenes(data)}, ["no-movement", "turn-around"], config,
+    units = P.plan_units({"dense": P.dataset_scenes(data)}, ["no-movement", "turn-around"], config,
                          out / "results")
     P.run_units(units, config, out / "results", progress=False)
     export_results(out, root / "results" / "oracle")

@@ -359,7 +359,7 @@ def test_ray_evaluation_survives_a_killed_worker_and_matches_the_serial_run(tmp_
     from eval.episodes import read_results
     from policy.fixtures.oracle_scene import build_oracle_dataset
 
-    scene = P.dataset_test_scenes(build_oracle_dataset(tmp_path / "oracle", scenes=1, test_starts=6))[0]
+    scene = P.dataset_scenes(build_oracle_dataset(tmp_path / "oracle", scenes=1, test_starts=6))[0]
     methods = ["random", "camera-descent-t1"]
 
     def evaluate(out: Path, **cfg) -> tuple[dict, dict]:
