@@ -210,8 +210,8 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--data", default="data/mini", help="dataset folder (default: data/mini)")
     s.add_argument("--methods", default="all",
                    help="comma list of methods, or 'all' (default): no-movement, turn-around, camera-descent-t1, "
-                        "camera-descent-t2, scene-descent, random, markov, active-markov, learned:<name>, "
-                        "learned-sampled:<name>")
+                        "camera-descent-t2, scene-descent, scene-descent-plan-once, random, markov, active-markov, "
+                        "learned:<name>, learned-sampled:<name>")
     s.add_argument("--out", default=None, help="report folder (default: reports/<date>)")
     s.add_argument("--split", choices=list(SPLITS), default="test",
                    help="the split evaluated (default test: final numbers only; tune on val)")

@@ -2,8 +2,9 @@
 
 Names (``METHODS=`` of ``make eval``):
 
-    no-movement, turn-around, camera-descent-t1, camera-descent-t2, scene-descent, random,
-    markov, active-markov                       the heuristic baselines (eval.baselines, eval.markov)
+    no-movement, turn-around, camera-descent-t1, camera-descent-t2, scene-descent,
+    scene-descent-plan-once, random, markov, active-markov
+                                                the heuristic baselines (eval.baselines, eval.markov)
     learned:<name>                              an exported PPO policy: policy/artifacts/policy-<name>.zip,
                                                 or learned:<path to a .zip>; its most likely action
     learned-sampled:<name>                      the same policy, actions drawn from its distribution
@@ -29,8 +30,8 @@ ARTIFACTS = REPO_ROOT / "policy" / "artifacts"
 LEARNED_PREFIX = "learned:"
 SAMPLED_PREFIX = "learned-sampled:"
 
-BASELINES = ("no-movement", "turn-around", "camera-descent-t1", "camera-descent-t2", "scene-descent", "random",
-             "markov", "active-markov")
+BASELINES = ("no-movement", "turn-around", "camera-descent-t1", "camera-descent-t2", "scene-descent",
+             "scene-descent-plan-once", "random", "markov", "active-markov")
 
 # How each method appears in the tables, in the paper's order, and which table it belongs to.
 LABELS = {
@@ -39,6 +40,7 @@ LABELS = {
     "camera-descent-t1": "Camera-descent (t+1)",
     "camera-descent-t2": "Camera-descent (t+2)",
     "scene-descent": "Scene-descent",
+    "scene-descent-plan-once": "Scene-descent (plan once)",
     "random": "Random",
     "markov": "Markov Loc.",
     "active-markov": "Active Markov Loc.",
@@ -179,6 +181,8 @@ def make_policy(name: str):
         return b.CameraDescent(b.DescentConfig(horizon=2))
     if name == "scene-descent":
         return b.SceneDescent()
+    if name == "scene-descent-plan-once":
+        return b.SceneDescent(b.SceneDescentConfig(replan=False))
     if name == "random":
         return b.RandomPolicy()
     from eval.markov import MarkovLocalisation, MarkovConfig

@@ -345,6 +345,7 @@ class Perception:
     stop: bool  # the stop rule's verdict on hypothesis 0 (EnvConfig.stop_rule)
     color: np.ndarray | None = None  # the frame's colour (live: full size; cached: the small hit frame)
     lattice_index: tuple[int, int] | None = None
+    stop_check_ms: float = 0.0  # live: what the stop rule's extra evidence cost (> 0 only for a stop candidate)
 
     @property
     def estimate(self) -> np.ndarray | None:
@@ -360,7 +361,7 @@ def perceive_live(data: SceneData, config: EnvConfig, true_pose: np.ndarray, rng
     cu = decision.evidence.uncertainty
     pts = frame_points(frame.depth, data.intr, config.observation.hit_frame_width)
     return Perception(hyps, float(cu.rotation_deg), float(cu.translation_cm), pts, decision.stop and bool(hyps),
-                      frame.color)
+                      frame.color, stop_check_ms=float(decision.extra_ms))
 
 
 def hit_intrinsics(intr: Intrinsics, width: int) -> Intrinsics:
