@@ -28,6 +28,18 @@ agreement of neighbour -> camera is low), while its own points are re-observed
 by them; a frame is therefore judged by its own points (the pairs it is
 ``a`` of). Directed pairs with fewer than ``min_projected`` projected points
 do not overlap and are skipped.
+
+"Agrees with some frame" cannot vouch for frames whose poses are wrong
+together: three consecutive poses moved by the same 72 cm agree with each
+other, and the frame between the other two does so best. So a frame must
+also agree with at least half of the frames it agrees or contradicts
+(``inconsistent_frames``): a pair agrees when either direction reaches the
+agreement threshold (either, as occlusion lowers one direction), and
+contradicts when neither does and one sees through the other's points
+(occlusion alone, as through a wall between rooms, is no evidence either
+way); frames found wrong are taken out most contradicted first and no
+longer vote, so a right frame beside wrong ones is not outvoted by them,
+and a frame that agrees only with frames found wrong moved with them.
 """
 
 from __future__ import annotations
@@ -37,6 +49,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from aclkit.conventions import Intrinsics, invert_pose, transform_points
+
+MIN_FRAME_SUPPORT = 0.5  # a frame must agree with at least this fraction of the frames it contradicts or agrees with
+# Two frames that agree in neither direction contradict each other only where one sees through this fraction of the
+# other's points: without it, they are hidden from each other (a wall between two rooms, a cupboard), which right
+# poses give too. Frames moved 72 cm see through >= 0.31 of a right frame's points in 95 % of such pairs (7-Scenes).
+MIN_CONTRADICTING_VIOLATION = 0.1
 
 
 @dataclass
@@ -101,6 +119,63 @@ def own_agreement(names: list[str], pairs: list[DepthPair]) -> dict[str, float |
     for pr in pairs:
         best[pr.a] = max(best[pr.a] or 0.0, pr.agreement)
     return best
+
+
+def inconsistent_frames(names: list[str], pairs: list[DepthPair], min_agreement: float,
+                        min_support: float = MIN_FRAME_SUPPORT,
+                        min_violation: float = MIN_CONTRADICTING_VIOLATION) -> tuple[list[str], dict[str, float | None]]:
+    """Frames whose depth disagrees with the stream, in ``names`` order, and each frame's support.
+
+    Two frames agree when a checked pair of theirs, in either direction,
+    reaches ``min_agreement``; they contradict each other when neither does
+    and one direction's violation reaches ``min_violation``; otherwise they
+    are hidden from each other and say nothing. A frame's support is the
+    fraction of the frames it agrees with or contradicts, not counting frames
+    found wrong, that agree with it (None when there are none).
+
+    Found wrong are: the frames whose own points agree with no frame (best
+    ``own_agreement`` < ``min_agreement``); then, one at a time, among the
+    frames with support below ``min_support``, the one that contradicts the
+    most frames not found wrong (ties: lower support, then stream order),
+    recounting after each. Removing the most contradicted frame first is the
+    greedy cover of the contradictions: the fewest frames that explain them,
+    where local counts alone can make a short stretch of right frames beside
+    a larger block of wrong ones look wrong. Last, the frames whose every
+    agreeing frame was found wrong (and that agree with or contradict no
+    other): they moved with them (frame-000020 between two moved frames it
+    agrees with).
+    """
+    own = own_agreement(names, pairs)
+    wrong = {n for n in names if own[n] is not None and own[n] < min_agreement}
+    best: dict[tuple[str, str], tuple[float, float]] = {}  # both directions: (agreement, violation)
+    for pr in pairs:
+        key = (pr.a, pr.b) if pr.a < pr.b else (pr.b, pr.a)
+        agreement, violation = best.get(key, (0.0, 0.0))
+        best[key] = (max(agreement, pr.agreement), max(violation, pr.violation))
+    agree: dict[str, dict[str, bool]] = {n: {} for n in names}  # True: they agree; False: they contradict
+    for (a, b), (agreement, violation) in best.items():
+        if agreement >= min_agreement or violation >= min_violation:
+            agree[a][b] = agree[b][a] = agreement >= min_agreement
+
+    def counts(n: str) -> tuple[int, int]:
+        """(agreeing, contradicting) frames of ``n``, not counting frames found wrong."""
+        votes = [ok for m, ok in agree[n].items() if m not in wrong]
+        return sum(votes), len(votes) - sum(votes)
+
+    def support(n: str) -> float | None:
+        pro, con = counts(n)
+        return pro / (pro + con) if pro + con else None
+
+    while True:
+        suspects = [n for n in names if n not in wrong and (s := support(n)) is not None and s < min_support]
+        if not suspects:
+            break
+        # The most contradicted first; max() keeps the first of equals, so ties go in stream order.
+        wrong.add(max(suspects, key=lambda n: (counts(n)[1], -support(n))))
+    followers = [n for n in names if n not in wrong and counts(n) == (0, 0)
+                 and any(ok for m, ok in agree[n].items() if m in wrong)]
+    wrong.update(followers)
+    return [n for n in names if n in wrong], {n: support(n) for n in names}
 
 
 def consecutive_overlap(names: list[str], poses: dict[str, np.ndarray], depths: dict[str, np.ndarray],

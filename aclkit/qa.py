@@ -27,7 +27,9 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
 5. (d) Depth consistency (``aclkit.depth_consistency``, no texture needed):
    every overlapping pair's depths must agree under the given poses (no
    seeing through surfaces), checked both ways; a frame whose own points
-   agree with no other frame is named. Consecutive keyframes that
+   agree with no other frame is named, and so is one that agrees with fewer
+   than half of the frames it overlaps (poses moved together agree with each
+   other). Consecutive keyframes that
    re-observe little of each other are flagged.
 
 SfM needs matchable texture and overlap. When fewer than
@@ -40,12 +42,19 @@ become warnings and (d) decides. It catches the same convention errors
 (flipped axes, mirrored worlds, wrong scale, a misplaced frame).
 
 Outputs in ``out_dir`` (``SceneLayout(root).qa`` for a scene): ``report.json``
-(every number, the thresholds, pass/fail with reasons, warnings) and
-``summary.md``, both written atomically. A work folder (temporary unless one
-is given) holds the database and the SfM model under a fingerprint of the
-colour files, intrinsics and settings, so a rerun after a pose fix repeats
-only triangulation and alignment. Reruns give the same report:
-single-threaded pycolmap with fixed seeds, and no timings in the report.
+(every number, the thresholds, pass/fail with reasons, warnings, and the
+checksum of the stream it judged) and ``summary.md``, both written
+atomically, and ``colmap.log``, COLMAP's own log lines of the run (glog
+writes them to file descriptor 2; they are sent there instead of the
+terminal, see ``qa_colmap.colmap_output_to``). An existing report is reused
+only when it was made by this QA version, with the same thresholds, for a
+stream with the same checksum (``stream_checksum``: every byte QA reads);
+an edited or re-rendered stream is judged again. A work folder (temporary
+unless one is given) holds the database and the SfM model under a
+fingerprint of the colour files, intrinsics and settings
+(``stream_fingerprint``), so a rerun after a pose fix repeats only
+triangulation and alignment. Reruns give the same report: single-threaded
+pycolmap with fixed seeds, and no timings in the report.
 
 Frames and units: poses are (4, 4) float64 ``world_from_cam`` (OpenCV
 camera axes, metres; ``aclkit.conventions``); errors in centimetres and
@@ -79,10 +88,11 @@ from aclkit import depth_consistency, fileio
 from aclkit.conventions import Intrinsics, rotation_error_deg
 from aclkit.fileio import FormatError
 from aclkit import recipe as recipes
-from aclkit.qa_colmap import (MIN_FRAMES, align_to_given, depth_ratios, extract_and_match, map_incrementally,
-                              read_matches, relative_errors, triangulate_given)
-from aclkit.qa_report import (MIN_DEPTH_SAMPLES, QA_VERSION, REPORT, SUMMARY, DepthQA, FrameQA, MappingQA, PairQA,
-                              QAReport, TrackQA, TriangulationQA, read_report, render_summary, sfm_coverage)
+from aclkit.qa_colmap import (MIN_FRAMES, align_to_given, colmap_output_to, depth_ratios, extract_and_match,
+                              map_incrementally, read_matches, relative_errors, triangulate_given)
+from aclkit.qa_report import (COLMAP_LOG, MIN_DEPTH_SAMPLES, QA_VERSION, REPORT, SUMMARY, DepthQA, FrameQA,
+                              MappingQA, PairQA, QAReport, TrackQA, TriangulationQA, read_report, render_summary,
+                              sfm_coverage)
 from aclkit.qa_verdict import advise, judge
 from aclkit.recipe import QAParams, validate_qa
 from aclkit.scene_format import SceneLayout, frame_paths, list_frames, read_intrinsics
@@ -103,7 +113,8 @@ def stream_fingerprint(stream_dir: Path | str, names: list[str], intr: Intrinsic
     """SHA-256 of what the feature database depends on: colour bytes, intrinsics, settings.
 
     Poses are deliberately left out: they only enter triangulation and
-    alignment, which are always recomputed.
+    alignment, which are always recomputed. It keys the work folder only;
+    a report is keyed by ``stream_checksum``.
     """
     h = hashlib.sha256()
     settings = {"intrinsics": asdict(intr), "max_num_features": params.max_num_features,
@@ -114,6 +125,25 @@ def stream_fingerprint(stream_dir: Path | str, names: list[str], intr: Intrinsic
         color = frame_paths(Path(stream_dir), n)["color"]
         h.update(color.name.encode())
         h.update(fileio.sha256_file(color).encode())
+    return h.hexdigest()
+
+
+def stream_checksum(stream_dir: Path | str, names: list[str]) -> str:
+    """SHA-256 over every byte QA reads from the stream: what a report judged.
+
+    The frame names, ``intrinsics.yaml`` and each frame's colour, depth (EXR
+    and PNG; QA reads the EXR where there is one, the PNG otherwise) and pose
+    files, each by its SHA-256, a missing one marked as missing. Whole
+    contents rather than sizes and modification times: a re-rendered frame or
+    an edited pose has the same size, and copies keep times (``cp -p``,
+    rsync), so only contents are sound; hashing a stream costs well under a
+    second against the minutes QA takes.
+    """
+    stream_dir = Path(stream_dir)
+    h = hashlib.sha256()
+    files = [stream_dir / "intrinsics.yaml"] + [p for n in names for p in frame_paths(stream_dir, n).values()]
+    for path in files:
+        h.update(f"{path.name}\0{fileio.sha256_file(path) if path.is_file() else 'missing'}\n".encode())
     return h.hexdigest()
 
 
@@ -153,10 +183,14 @@ def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None 
     """Validate a stream folder's poses with pycolmap; write ``report.json`` and ``summary.md`` to ``out_dir``.
 
     Skips and returns the existing report unless ``overwrite``, or unless it
-    was made with other thresholds or another QA version. ``work_dir`` keeps
+    was made with other thresholds, by another QA version or for a stream
+    with another ``stream_checksum`` (frames, poses or intrinsics edited or
+    re-rendered since). COLMAP's log goes to ``out_dir/colmap.log``, not the
+    terminal. ``work_dir`` keeps
     the database and SfM model, reused while the colour frames, intrinsics
     and settings are unchanged; by default a temporary folder is used and
-    removed, so a scene's ``qa/`` slot holds only the two report files.
+    removed, so a scene's ``qa/`` slot holds only the two report files and
+    the log.
     Raises FormatError for a missing or malformed stream (including poses
     that are not rigid, e.g. a world axis flipped without fixing the
     rotation) and ValueError for fewer than ``MIN_FRAMES`` frames. A stream
@@ -166,26 +200,32 @@ def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None 
     stream_dir, out_dir = Path(stream_dir), Path(out_dir)
     params = validate_qa(params if params is not None else QAParams(), "QAParams")
     report_path = out_dir / REPORT
+    names = list_frames(stream_dir)
+    checksum = stream_checksum(stream_dir, names)  # before anything is read: a later edit makes it stale
     if report_path.is_file() and not overwrite:
         try:
             old = read_report(report_path)
         except FormatError as e:
             log.info("recomputing QA: %s", e)
         else:
-            if old.qa_version == QA_VERSION and old.thresholds == params:
+            stale = [why for why, differs in [("QA version", old.qa_version != QA_VERSION),
+                                              ("thresholds", old.thresholds != params),
+                                              ("stream", old.stream_checksum != checksum)] if differs]
+            if not stale:
                 log.info("QA report exists, skipping: %s", report_path)
                 return old
+            log.info("recomputing QA: the report in %s was made for another %s", out_dir, " and ".join(stale))
     if work_dir is not None:
-        return _run_qa(stream_dir, out_dir, params, Path(work_dir))
+        return _run_qa(stream_dir, out_dir, params, Path(work_dir), names, checksum)
     with tempfile.TemporaryDirectory(prefix="aclkit-qa-") as tmp:
-        return _run_qa(stream_dir, out_dir, params, Path(tmp) / "work")
+        return _run_qa(stream_dir, out_dir, params, Path(tmp) / "work", names, checksum)
 
 
-def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QAReport:
+def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path, names: list[str],
+            checksum: str) -> QAReport:
     """``run_qa`` after the skip check, with the work folder decided."""
     report_path = out_dir / REPORT
     t0 = time.perf_counter()
-    names = list_frames(stream_dir)
     if len(names) < MIN_FRAMES:
         raise ValueError(f"{stream_dir}: {len(names)} frame(s); QA needs at least {MIN_FRAMES}")
     intr = read_intrinsics(stream_dir / "intrinsics.yaml")
@@ -195,53 +235,57 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
     given = _read_given_poses(stream_dir, names)
     image_names = [frame_paths(stream_dir, n)["color"].name for n in names]
 
-    database = work / "database.db"
-    fingerprint = stream_fingerprint(stream_dir, names, intr, params)
-    if _prepare_work(work, fingerprint):
-        log.info("reusing features and matches in %s", database)
-    else:
-        log.info("extracting and matching features of %d frames", len(names))
-        extract_and_match(database, stream_dir, image_names, intr, params)
-        fileio.write_text(work / "fingerprint.txt", fingerprint + "\n")
-    ids, keypoints, matched, pair_inliers = read_matches(database)
-    if sorted(ids) != sorted(image_names):
-        raise FormatError(database, "database images differ from the stream's colour frames")
+    # COLMAP logs hundreds of lines a stream straight to file descriptor 2: into the log beside the report.
+    log_path = out_dir / COLMAP_LOG
+    fileio.write_text(log_path, f"# COLMAP's log of the QA of {stream_dir} (pycolmap {pycolmap.__version__})\n")
+    with colmap_output_to(log_path):
+        database = work / "database.db"
+        fingerprint = stream_fingerprint(stream_dir, names, intr, params)
+        if _prepare_work(work, fingerprint):
+            log.info("reusing features and matches in %s", database)
+        else:
+            log.info("extracting and matching features of %d frames", len(names))
+            extract_and_match(database, stream_dir, image_names, intr, params)
+            fileio.write_text(work / "fingerprint.txt", fingerprint + "\n")
+        ids, keypoints, matched, pair_inliers = read_matches(database)
+        if sorted(ids) != sorted(image_names):
+            raise FormatError(database, "database images differ from the stream's colour frames")
 
-    # (a) triangulation with the given poses
-    tri = triangulate_given(database, stream_dir, given, work / "triangulated", params)
-    triangulated = {tri.images[i].name: tri.images[i].num_points3D for i in tri.reg_image_ids()}
-    fractions = {n: (triangulated.get(n, 0) / matched[n] if matched[n] else 0.0) for n in image_names}
-    ratios = depth_ratios(tri, stream_dir, intr)
-    tri_qa = TriangulationQA(
-        num_points3d=tri.num_points3D(),
-        mean_reprojection_error_px=float(tri.compute_mean_reprojection_error()) if tri.num_points3D() else None,
-        mean_track_length=float(tri.compute_mean_track_length()) if tri.num_points3D() else 0.0,
-        median_triangulated_fraction=float(np.median(list(fractions.values()))),
-        frames_with_observations_fraction=sum(triangulated.get(n, 0) > 0 for n in image_names) / len(image_names),
-        depth_samples=len(ratios),
-        depth_ratio_median=float(np.median(ratios)) if len(ratios) >= MIN_DEPTH_SAMPLES else None,
-        depth_within_10pct_fraction=(float(np.mean(np.abs(ratios - 1.0) <= 0.1))
-                                     if len(ratios) >= MIN_DEPTH_SAMPLES else None),
-    )
+        # (a) triangulation with the given poses
+        tri = triangulate_given(database, stream_dir, given, work / "triangulated", params)
+        triangulated = {tri.images[i].name: tri.images[i].num_points3D for i in tri.reg_image_ids()}
+        fractions = {n: (triangulated.get(n, 0) / matched[n] if matched[n] else 0.0) for n in image_names}
+        ratios = depth_ratios(tri, stream_dir, intr)
+        tri_qa = TriangulationQA(
+            num_points3d=tri.num_points3D(),
+            mean_reprojection_error_px=float(tri.compute_mean_reprojection_error()) if tri.num_points3D() else None,
+            mean_track_length=float(tri.compute_mean_track_length()) if tri.num_points3D() else 0.0,
+            median_triangulated_fraction=float(np.median(list(fractions.values()))),
+            frames_with_observations_fraction=sum(triangulated.get(n, 0) > 0 for n in image_names) / len(image_names),
+            depth_samples=len(ratios),
+            depth_ratio_median=float(np.median(ratios)) if len(ratios) >= MIN_DEPTH_SAMPLES else None,
+            depth_within_10pct_fraction=(float(np.mean(np.abs(ratios - 1.0) <= 0.1))
+                                         if len(ratios) >= MIN_DEPTH_SAMPLES else None),
+        )
 
-    # (b) incremental mapping, cached with the database: it does not depend on the given poses
-    sfm_dir = work / "sfm"
-    sfm_stamp = work / "sfm.txt"
-    sfm_fingerprint = _mapping_fingerprint(fingerprint, params)
-    if sfm_stamp.is_file() and sfm_stamp.read_text().strip() == sfm_fingerprint:
-        rec = pycolmap.Reconstruction(sfm_dir / "best") if (sfm_dir / "best").is_dir() else None
-        num_models = int(fileio.read_json(work / "sfm.json")["num_models"])
-        log.info("reusing the SfM model in %s", sfm_dir)
-    else:
-        shutil.rmtree(sfm_dir, ignore_errors=True)
-        rec, num_models = map_incrementally(database, stream_dir, sfm_dir / "models", params)
-        if rec is not None:
-            (sfm_dir / "best").mkdir(parents=True)
-            rec.write(sfm_dir / "best")
-        fileio.write_json(work / "sfm.json", {"num_models": num_models})
-        fileio.write_text(sfm_stamp, sfm_fingerprint + "\n")
-    sim, aligned, inliers = (None, {}, set()) if rec is None else align_to_given(rec, given, params)
-    registered = set() if rec is None else {rec.images[i].name for i in rec.reg_image_ids()}
+        # (b) incremental mapping, cached with the database: it does not depend on the given poses
+        sfm_dir = work / "sfm"
+        sfm_stamp = work / "sfm.txt"
+        sfm_fingerprint = _mapping_fingerprint(fingerprint, params)
+        if sfm_stamp.is_file() and sfm_stamp.read_text().strip() == sfm_fingerprint:
+            rec = pycolmap.Reconstruction(sfm_dir / "best") if (sfm_dir / "best").is_dir() else None
+            num_models = int(fileio.read_json(work / "sfm.json")["num_models"])
+            log.info("reusing the SfM model in %s", sfm_dir)
+        else:
+            shutil.rmtree(sfm_dir, ignore_errors=True)
+            rec, num_models = map_incrementally(database, stream_dir, sfm_dir / "models", params)
+            if rec is not None:
+                (sfm_dir / "best").mkdir(parents=True)
+                rec.write(sfm_dir / "best")
+            fileio.write_json(work / "sfm.json", {"num_models": num_models})
+            fileio.write_text(sfm_stamp, sfm_fingerprint + "\n")
+        sim, aligned, inliers = (None, {}, set()) if rec is None else align_to_given(rec, given, params)
+        registered = set() if rec is None else {rec.images[i].name for i in rec.reg_image_ids()}
     pos_err = {n: 100.0 * float(np.linalg.norm(p[:3, 3] - given[n][:3, 3])) for n, p in aligned.items()}
     rot_err = {n: rotation_error_deg(p[:3, :3], given[n][:3, :3]) for n, p in aligned.items()}
     rpe = [relative_errors([given[a], given[b]], [aligned[a], aligned[b]])
@@ -274,16 +318,19 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
         weak_pairs=[p for p in pairs if p.inliers < params.min_pair_inliers],
     )
 
-    depth_qa = check_depth(stream_dir, names, {n: given[img] for n, img in zip(names, image_names)}, intr, params)
+    depth_qa, own, support = check_depth(stream_dir, names, {n: given[img] for n, img in zip(names, image_names)},
+                                         intr, params)
 
     frames = [FrameQA(name=n, keypoints=keypoints[img], matched_keypoints=matched[img],
                       triangulated=triangulated.get(img, 0), triangulated_fraction=fractions[img],
                       registered=img in registered, position_error_cm=pos_err.get(img),
-                      rotation_error_deg=rot_err.get(img), sim3_inlier=img in inliers)
+                      rotation_error_deg=rot_err.get(img), sim3_inlier=img in inliers,
+                      depth_agreement=own[n], depth_support=support[n])
               for n, img in zip(names, image_names)]
     report = QAReport(stream=stream_dir.name, num_frames=len(names), passed=False, reasons=[], warnings=[],
                       thresholds=params, intrinsics=asdict(intr), triangulation=tri_qa, mapping=map_qa,
-                      trackability=track_qa, depth=depth_qa, sfm_applicable=False, pairs=pairs, frames=frames)
+                      trackability=track_qa, depth=depth_qa, sfm_applicable=False, pairs=pairs, frames=frames,
+                      stream_checksum=checksum, colmap_log=COLMAP_LOG)
     report.sfm_applicable = (sfm_coverage(report) >= params.sfm_min_frames_fraction
                              and map_qa.registered_fraction >= params.min_registered_fraction)
     report.reasons = judge(report)
@@ -298,8 +345,14 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path) -> QA
 
 
 def check_depth(stream_dir: Path, names: list[str], given: dict[str, np.ndarray], intr: Intrinsics,
-                params: QAParams) -> DepthQA:
-    """(d): every overlapping pair's depths under the given poses."""
+                params: QAParams) -> tuple[DepthQA, dict[str, float | None], dict[str, float | None]]:
+    """(d): every overlapping pair's depths under the given poses; also each frame's own agreement and support.
+
+    A frame is wrong when its own points agree with no frame, or when it
+    agrees with fewer than half of the frames it overlaps
+    (``depth_consistency.inconsistent_frames``: frames moved together agree
+    with each other, so "agrees with some frame" cannot vouch for them).
+    """
     from aclkit.fileio import read_depth_exr, read_depth_png
 
     depths = {}
@@ -310,19 +363,23 @@ def check_depth(stream_dir: Path, names: list[str], given: dict[str, np.ndarray]
               tolerance_rel=params.depth_tolerance_rel)
     checked = depth_consistency.check_stream(names, given, depths, intr, max_pair_distance_m=params.depth_max_pair_distance_m,
                                              min_projected=params.depth_min_projected, **kw)
-    own = depth_consistency.own_agreement(names, checked)  # a frame is judged by its own points
-    bad = [n for n in names if own[n] is not None and own[n] < params.min_frame_depth_agreement]
+    own = depth_consistency.own_agreement(names, checked)  # a frame's own points must agree with some frame
+    alone = {n for n in names if own[n] is not None and own[n] < params.min_frame_depth_agreement}
+    bad, support = depth_consistency.inconsistent_frames(names, checked, params.min_frame_depth_agreement)
     consecutive = depth_consistency.consecutive_overlap(names, given, depths, intr, **kw)
     viol = np.array([pr.violation for pr in checked])
-    return DepthQA(
+    depth_qa = DepthQA(
         pairs_checked=len(checked),
         violation_median=float(np.median(viol)) if len(viol) else None,
         violation_p90=float(np.percentile(viol, 90)) if len(viol) else None,
         agreement_median=float(np.median([pr.agreement for pr in checked])) if checked else None,
         overlap_median=float(np.median([pr.overlap for pr in checked])) if checked else None,
-        bad_frames=bad, unchecked_frames=[n for n in names if own[n] is None], consecutive_overlap=[round(c, 4) for c in consecutive],
+        bad_frames=bad, unchecked_frames=[n for n in names if n not in bad and support[n] is None],
+        consecutive_overlap=[round(c, 4) for c in consecutive],
         low_overlap_pairs=[PairQA(a, b, 0) for (a, b), c in zip(zip(names, names[1:]), consecutive)
-                           if c < params.min_consecutive_overlap])
+                           if c < params.min_consecutive_overlap],
+        outvoted_frames=[n for n in bad if n not in alone])
+    return depth_qa, own, support
 
 
 # ----------------------------------------------------------------- command line
@@ -344,11 +401,7 @@ def cmd_qa(args: argparse.Namespace) -> int:
 
         params = load_recipe(args.recipe).qa
     out = Path(args.out) if args.out else default_out_dir(args.stream)
-    # COLMAP logs every image at INFO level; keep its warnings and errors unless asked for more.
-    level = pycolmap.logging.minloglevel
-    if not getattr(args, "verbose", False):
-        pycolmap.logging.minloglevel = 1
-    try:
+    try:  # COLMAP's own log lines go to <out>/colmap.log, not the terminal
         report = run_qa(args.stream, out, params, overwrite=args.overwrite,
                         work_dir=Path(args.work) if args.work else None)
     except FormatError:
@@ -356,8 +409,6 @@ def cmd_qa(args: argparse.Namespace) -> int:
     except ValueError as e:
         log.error("%s", e)
         return 2
-    finally:
-        pycolmap.logging.minloglevel = level
     print(render_summary(report), end="")
     return 0 if report.passed else 1
 

@@ -4,12 +4,19 @@ and the robust Sim3 alignment of the SfM cameras to the given ones with its pose
 
 Poses are (4, 4) float64 ``world_from_cam`` (OpenCV camera axes, metres); COLMAP stores the inverse,
 ``cam_from_world``. Single-threaded with fixed seeds, so reruns agree.
+
+COLMAP logs through glog straight to file descriptor 2 (hundreds of lines a stream, none of them through
+Python's ``sys.stderr``); ``colmap_output_to`` sends them to a file for the duration of the pycolmap calls.
 """
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 import pycolmap
@@ -30,6 +37,60 @@ _VERIFIED = {
     pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
     pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC,
 }
+
+
+# ------------------------------------------------------------------- logging
+
+
+def _flush_c_stdio() -> None:
+    """Flush the C library's stdio buffers (native code's printf), so they land where they were written."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to load (not POSIX): nothing buffered there that we know of
+        pass
+
+
+@contextmanager
+def colmap_output_to(path: Path) -> Iterator[None]:
+    """Append everything written to file descriptors 1 and 2 inside the block to ``path``, then restore them.
+
+    pycolmap's own settings cannot do it: glog's ``set_log_destination``
+    makes files named by timestamp and process id and keeps them open for
+    the process's life, and with the defaults (``logtostderr`` off,
+    ``alsologtostderr`` on) glog writes every line both to stderr and to such
+    a file in /tmp. So for the block glog logs to stderr only, and stderr
+    (and stdout, for any native ``printf``) is the file. Python's own
+    ``sys.stderr`` writes go there too for the block: keep Python logging
+    that must reach the terminal outside it. Not thread-safe: the file
+    descriptors are the process's.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    to_stderr_only = pycolmap.logging.logtostderr
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
+    _flush_c_stdio()
+    log_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    saved = {}
+    try:
+        for fd in (1, 2):
+            try:
+                saved[fd] = os.dup(fd)
+            except OSError:  # closed (a daemon's): nothing to restore, and nothing written there is seen
+                continue
+            os.dup2(log_fd, fd)
+        pycolmap.logging.logtostderr = True
+        yield
+    finally:
+        pycolmap.logging.logtostderr = to_stderr_only
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+        _flush_c_stdio()
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(log_fd)
 
 
 # ------------------------------------------------------------ pycolmap stages

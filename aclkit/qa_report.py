@@ -16,7 +16,8 @@ from aclkit.recipe import QAParams, from_dict
 
 REPORT = "report.json"
 SUMMARY = "summary.md"
-QA_VERSION = 4  # bump when a metric's definition changes: old reports are then recomputed
+COLMAP_LOG = "colmap.log"  # COLMAP's own log lines (glog), beside the report rather than on the terminal
+QA_VERSION = 5  # bump when a metric's definition changes: old reports are then recomputed
 MIN_DEPTH_SAMPLES = 100  # fewer triangulated observations with valid depth give no scale verdict
 
 
@@ -33,6 +34,8 @@ class FrameQA:
     position_error_cm: Optional[float] = None  # after the Sim3 alignment
     rotation_error_deg: Optional[float] = None  # after the Sim3 alignment
     sim3_inlier: bool = False
+    depth_agreement: Optional[float] = None  # (d) best agreement of its own points with a frame; None: none overlaps
+    depth_support: Optional[float] = None  # (d) fraction of the frames it overlaps (not found wrong) agreeing with it
 
 
 @dataclass
@@ -95,10 +98,13 @@ class DepthQA:
     violation_p90: Optional[float]
     agreement_median: Optional[float]
     overlap_median: Optional[float]
-    bad_frames: list[str]  # frames whose own points agree with no overlapping frame
-    unchecked_frames: list[str]  # frames whose points land in no other frame (nothing to check them against)
+    # Frames found wrong: their own points agree with no overlapping frame, or they agree with fewer than half of
+    # the frames they overlap or only with frames found wrong (depth_consistency.inconsistent_frames).
+    bad_frames: list[str]
+    unchecked_frames: list[str]  # frames overlapping no frame but ones found wrong: nothing judged them
     consecutive_overlap: list[float]  # per consecutive pair
     low_overlap_pairs: list[PairQA]  # consecutive pairs below min_consecutive_overlap (inliers field: 0)
+    outvoted_frames: list[str] = field(default_factory=list)  # bad frames whose own points do agree with some frame
 
 
 @dataclass
@@ -121,6 +127,8 @@ class QAReport:
     frames: list[FrameQA]
     qa_version: int = QA_VERSION
     pycolmap_version: str = field(default_factory=lambda: pycolmap.__version__)
+    stream_checksum: str = ""  # of the stream judged (qa.stream_checksum); a report is reused only for the same one
+    colmap_log: str = ""  # COLMAP's log of the run, relative to the report's folder ("" when none was kept)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -174,7 +182,9 @@ def render_summary(report: QAReport) -> str:
     ]
     lines = [f"# QA: {report.stream}", "",
              f"**{'PASSED' if report.passed else 'FAILED'}** - {report.num_frames} frames, "
-             f"pycolmap {report.pycolmap_version}", ""]
+             f"pycolmap {report.pycolmap_version}", "",
+             f"Stream checksum (SHA-256 of its frames, poses and intrinsics): `{report.stream_checksum[:16]}`"
+             + (f"; COLMAP's log: `{report.colmap_log}`" if report.colmap_log else ""), ""]
     if report.reasons:
         lines += ["Reasons:", ""] + [f"- {r}" for r in report.reasons] + [""]
     if report.warnings:

@@ -3,6 +3,7 @@ the pycolmap checks (a)-(c) where SfM applies) and the warnings worth a look."""
 
 from __future__ import annotations
 
+from aclkit.depth_consistency import MIN_FRAME_SUPPORT
 from aclkit.qa_colmap import MIN_FRAMES
 from aclkit.qa_report import MIN_DEPTH_SAMPLES, QAReport, sfm_coverage
 
@@ -34,9 +35,14 @@ def judge_depth(report: QAReport) -> list[str]:
         reasons.append(f"under the given poses a median {d.violation_median:.3f} of co-visible points lie in front of "
                        f"the surface the other frame measured (> {q.max_depth_violation_median}; wrong pose "
                        f"convention or scale?)")
-    if d.bad_frames:
-        reasons.append(f"{len(d.bad_frames)} frame(s) whose depth agrees with no overlapping frame "
-                       f"(best agreement < {q.min_frame_depth_agreement}): {_fmt_frames(d.bad_frames)}")
+    alone = [n for n in d.bad_frames if n not in d.outvoted_frames]
+    if alone:
+        reasons.append(f"{len(alone)} frame(s) whose depth agrees with no overlapping frame "
+                       f"(best agreement < {q.min_frame_depth_agreement}): {_fmt_frames(alone)}")
+    if d.outvoted_frames:
+        reasons.append(f"{len(d.outvoted_frames)} frame(s) whose depth agrees with fewer than "
+                       f"{MIN_FRAME_SUPPORT:.0%} of the frames it overlaps (frames found wrong not counted), or "
+                       f"only with frames found wrong (poses moved together?): {_fmt_frames(d.outvoted_frames)}")
     return reasons
 
 

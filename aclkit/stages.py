@@ -91,7 +91,7 @@ STAGE_VERSIONS: dict[str, int] = {
     "render": 1,
     "shade": 1,
     "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged
-    "qa": 1,
+    "qa": 2,  # 2: the report is keyed on the stream's checksum; frames outvoted by their overlaps fail by name
     "relocaliser": 1,
     "uncertainty": 2,  # 2: lattice format 2 with the stop rules' evidence
 }

@@ -9,7 +9,7 @@ import pytest
 
 from aclkit import qa
 from aclkit.conventions import BLENDER_FROM_OPENCV, Intrinsics, PlanarPose, world_from_cam_planar
-from aclkit.depth_consistency import check_stream, consecutive_overlap, own_agreement
+from aclkit.depth_consistency import DepthPair, check_stream, consecutive_overlap, inconsistent_frames, own_agreement
 from aclkit.fileio import write_pose
 from aclkit.recipe import QAParams
 from aclkit.scene_format import frame_paths, read_stream
@@ -77,6 +77,65 @@ def test_a_camera_behind_an_occluder_is_judged_by_its_own_points():
     moved["b"][0, 3] += 0.6
     own = own_agreement(names, check_stream(names, moved, depths, intr, stride=1))
     assert own["b"] < 0.5 and own["a"] > 0.9 and own["a2"] > 0.9, own
+
+
+def _voting_pairs(names: list[str], moved: set[str], reach: int = 3) -> list[DepthPair]:
+    """Both directions of every pair up to ``reach`` frames apart: agreeing unless exactly one of them moved,
+    then seeing through 40 % of each other's points."""
+    return [DepthPair(a, b, 1000, 0.5, 0.0, 0.97) if (a in moved) == (b in moved) else DepthPair(a, b, 1000, 0.0, 0.4, 0.05)
+            for i, a in enumerate(names) for j, b in enumerate(names) if a != b and abs(i - j) <= reach]
+
+
+def test_frames_moved_together_are_outvoted_and_their_neighbours_are_not():
+    # A chain (each frame overlaps the three before and after it, like keyframes 60 degrees apart) with a
+    # block of three moved together: f6 and f7, at the end, see more moved frames than right ones.
+    names = [f"f{i}" for i in range(8)]
+    moved = {"f3", "f4", "f5"}  # the same shift: they agree with each other, f4 (between the others) best
+    pairs = _voting_pairs(names, moved)
+    own = own_agreement(names, pairs)
+    assert own["f4"] > 0.9  # "its own points agree with some frame" vouches for all three
+    wrong, support = inconsistent_frames(names, pairs, min_agreement=0.5)
+    assert wrong == ["f3", "f4", "f5"]
+    assert all(support[n] == 0.0 for n in moved)
+    assert all(support[n] == 1.0 for n in names if n not in moved)  # wrong neighbours have no vote
+    # A moved frame that overlaps only the moved frames beside it agrees with them alone: it moved with them.
+    names = [f"f{i}" for i in range(10)]
+    moved = {"f4", "f5", "f6"}
+    pairs = [pr for pr in _voting_pairs(names, moved) if "f5" not in (pr.a, pr.b) or {pr.a, pr.b} <= moved]
+    wrong, support = inconsistent_frames(names, pairs, min_agreement=0.5)
+    assert wrong == ["f4", "f5", "f6"] and support["f5"] is None
+    assert inconsistent_frames(names, _voting_pairs(names, set()), 0.5) == ([], {n: 1.0 for n in names})
+    # Occlusion lowers one direction only: a pair agrees when either direction does.
+    one_way = [pr for pr in _voting_pairs(names, set()) if not (pr.a == "f0" and pr.b in ("f1", "f2"))]
+    one_way += [DepthPair("f0", b, 1000, 0.1, 0.0, 0.2) for b in ("f1", "f2")]
+    assert inconsistent_frames(names, one_way, 0.5)[0] == []
+    # A frame with no overlapping frame has no votes: nothing judges it.
+    far = inconsistent_frames(names + ["alone"], _voting_pairs(names, set()), 0.5)
+    assert far[0] == [] and far[1]["alone"] is None
+
+
+def test_frames_hidden_from_each_other_by_a_wall_are_no_evidence():
+    # Two rooms along z, a wall at z = 2 between them (far wall of the second at z = 5), cameras facing +z
+    # within 3 m of each other across it: the second room's points are hidden behind the wall in the first
+    # room's frames (agreement 0, and nothing seen through). Occlusion, not a contradiction.
+    intr = Intrinsics(width=64, height=48, fx=48.0, fy=48.0, cx=32.0, cy=24.0)
+    centres = {"a": [0.0, 0.0, 0.0], "a2": [0.3, 0.0, 0.0], "b": [0.0, 0.0, 2.5], "b2": [0.3, 0.0, 2.5],
+               "b3": [-0.3, 0.0, 2.5]}
+    poses = {n: np.eye(4) for n in centres}
+    for n, c in centres.items():
+        poses[n][:3, 3] = c
+    depths = {n: np.full((intr.height, intr.width), (2.0 if c[2] < 2.0 else 5.0) - c[2], np.float32)
+              for n, c in centres.items()}
+    names = list(centres)
+    pairs = check_stream(names, poses, depths, intr, stride=1)
+    across = [pr for pr in pairs if pr.a.startswith("b") and pr.b.startswith("a")]
+    assert across and all(pr.agreement == 0.0 and pr.violation == 0.0 for pr in across)
+    wrong, support = inconsistent_frames(names, pairs, 0.5)
+    assert wrong == [] and all(s == 1.0 for s in support.values()), support
+    # The wall hides no error in either room: b2 moved 72 cm towards the far wall sees through b's and b3's.
+    moved = {n: p.copy() for n, p in poses.items()}
+    moved["b2"][2, 3] += 0.72
+    assert inconsistent_frames(names, check_stream(names, moved, depths, intr, stride=1), 0.5)[0] == ["b2"]
 
 
 def test_consecutive_overlap_is_high_for_a_turn_and_zero_for_opposite_views(frames):

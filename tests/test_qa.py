@@ -190,6 +190,37 @@ def test_one_replaced_pose_fails_naming_that_frame(workspace):
     assert r.mapping.registered_fraction == 1.0 and r.trackability.weak_pairs == []
 
 
+SHIFT_72CM = np.array([0.6, -0.4, 0.0])  # 72 cm
+
+
+@pytest.mark.parametrize("moved", [FRAMES[13:14], FRAMES[12:14], FRAMES[12:15]], ids=["one", "two", "three"])
+def test_poses_moved_72cm_fail_naming_each_moved_frame(workspace, moved):
+    """Frames moved together agree with each other in depth (frame-000144 best, between the other two): the
+    depth check must still name each of them, as it decides alone where SfM cannot vouch (our keyframes)."""
+    kind = f"moved-{len(moved)}"
+
+    def shift(poses: list[np.ndarray]) -> list[np.ndarray]:
+        out = [p.copy() for p in poses]
+        for i in (FRAMES.index(n) for n in moved):
+            out[i][:3, 3] += SHIFT_72CM
+        return out
+
+    stream = _copy_with_poses(workspace["stream"], workspace["root"] / kind, shift)
+    r = qa.run_qa(stream, workspace["root"] / f"qa-{kind}", QAParams(), work_dir=workspace["work"])
+    assert not r.passed
+    assert r.depth.bad_frames == moved, r.depth.bad_frames  # each moved frame, and no other
+    depth_reasons = [x for x in r.reasons if "depth agrees" in x]
+    for name in moved:
+        assert any(name in x for x in depth_reasons), (name, r.reasons)
+    assert all(f.depth_support == 0.0 for f in r.frames if f.name in moved)
+    assert all(f.depth_support == 1.0 for f in r.frames if f.name not in moved)
+    # Where SfM cannot vouch for a stream, the depth verdict alone names them.
+    alone = copy.deepcopy(r)
+    alone.sfm_applicable = False
+    for name in moved:
+        assert _any(qa_verdict.judge(alone), name), (name, qa_verdict.judge(alone))
+
+
 def test_a_frame_that_triangulates_nothing_fails_only_if_sfm_cannot_vouch_for_it(workspace):
     r = copy.deepcopy(_qa(workspace, "true"))
     f = r.frames[3]
