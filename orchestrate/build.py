@@ -56,6 +56,10 @@ class SceneResult:
     detail: str = ""
 
 
+# Recipe keys that change no scene: a dataset built before their text changed keeps its scenes.
+COSMETIC_RECIPE_KEYS = ("description",)
+
+
 def recipe_clashes(old: dict, new: dict, prefix: str = "") -> list[str]:
     """Keys set in both resolved recipes with different values.
 
@@ -65,6 +69,8 @@ def recipe_clashes(old: dict, new: dict, prefix: str = "") -> list[str]:
     """
     out = []
     for key in sorted(set(old) & set(new)):
+        if not prefix and key in COSMETIC_RECIPE_KEYS:
+            continue
         a, b = old[key], new[key]
         if isinstance(a, dict) and isinstance(b, dict):
             out += recipe_clashes(a, b, f"{prefix}{key}.")

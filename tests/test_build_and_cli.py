@@ -178,6 +178,7 @@ def test_new_recipe_settings_do_not_clash_but_changed_ones_do():
     old = {"name": "t", "render": {"samples": 2}, "qa": {"seed": 0}}
     assert build.recipe_clashes(old, {**old, "uncertainty": {"n_cd": 12}, "qa": {"seed": 0, "x": 1}}) == []
     assert build.recipe_clashes(old, {**old, "render": {"samples": 4}}) == ["render.samples"]
+    assert build.recipe_clashes(old, {**old, "description": "reworded"}) == []  # changes no scene
 
 
 def test_stage_lists_are_checked(tmp_path):
