@@ -3,7 +3,9 @@
 Each scene is built exactly as ``make dataset`` builds it: ``python -m
 pipeline.build_scene`` in a fresh subprocess (plan, mesh, traversable map,
 preview, PLY, Mitsuba XML, .blend, metadata, manifest). Peak memory is the
-child's maximum resident set size. Target: <= 60 s and <= 4 GB per scene.
+child's maximum resident set size. Target: <= 60 s and <= 4 GB per scene,
+under ~2M triangles, and at least 5 % of the surface area off the world axes
+(``off_axis_area_fraction`` of each scene's metadata, also per scene below).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def run() -> dict:
     recipe = load_recipe(RECIPE)
     specs = scene_specs(recipe)
     chosen = [s for s in specs if s.split == "train"][:1] + [s for s in specs if s.split == "test"][:SCENES - 1]
-    seconds, peaks, triangles, areas, ply_mb, blend_mb = [], [], [], [], [], []
+    seconds, peaks, triangles, areas, ply_mb, blend_mb, off_axis = [], [], [], [], [], [], {}
     with tempfile.TemporaryDirectory(prefix="bench-scene-") as tmp:
         for spec in chosen:
             out = Path(tmp) / spec.scene_id
@@ -52,6 +54,7 @@ def run() -> dict:
             seconds.append(s)
             peaks.append(peak)
             triangles.append(meta.statistics["triangles"])
+            off_axis[spec.scene_id] = meta.statistics["off_axis_area_fraction"]
             areas.append(meta.area_m2)
             ply_mb.append(layout.mesh.stat().st_size / 2**20)
             blend_mb.append(layout.blend.stat().st_size / 2**20)
@@ -63,6 +66,10 @@ def run() -> dict:
             "build_seconds_max": {"value": round(max(seconds), 2), "unit": "s"},
             "peak_memory_max": {"value": round(max(peaks), 1), "unit": "MB"},
             "triangles_mean": {"value": int(sum(triangles) / n), "unit": "triangles"},
+            "triangles_max": {"value": int(max(triangles)), "unit": "triangles"},
+            "off_axis_area_fraction_min": {"value": round(min(off_axis.values()), 4), "unit": "fraction"},
+            "off_axis_area_fraction_mean": {"value": round(sum(off_axis.values()) / n, 4), "unit": "fraction"},
+            **{f"off_axis_area_fraction[{k}]": {"value": v, "unit": "fraction"} for k, v in off_axis.items()},
             "floor_area_mean": {"value": round(sum(areas) / n, 2), "unit": "m^2"},
             "ply_size_mean": {"value": round(sum(ply_mb) / n, 2), "unit": "MB"},
             "blend_size_mean": {"value": round(sum(blend_mb) / n, 2), "unit": "MB"},

@@ -35,6 +35,7 @@ from pipeline.checks import map_problems, plan_problems
 from pipeline.meshing import SceneMesh, build_mesh
 from pipeline.scene_folder import GENERATOR, emitters_from_lights, map_statistics, plain, write_mesh_map_preview
 from pipeline.scene_plan import ScenePlan, object_counts, plan_scene, plan_statistics, stratified_quantile, target_area
+from pipeline.shapes import off_axis_area_fraction
 from pipeline.traversable import MapResult, compute_map
 
 log = logging.getLogger("aclkit.pipeline")
@@ -124,6 +125,7 @@ def build(recipe: Recipe, scene_id: str, split: str, seed: int, out: Path, with_
         "attempts": built.attempts,
         "vertices": int(len(mesh.vertices)),
         "triangles": int(len(mesh.faces)),
+        "off_axis_area_fraction": round(off_axis_area_fraction(mesh.vertices, mesh.faces), 4),
         "objects_in_mesh": len(mesh.object_names),
     })
     if with_blend:

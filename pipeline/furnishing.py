@@ -3,16 +3,23 @@
 Placement rules (all boxes world frame, metres):
 
 * wall groups stand with their back against a wall, clear of the skirting;
-  hung groups (pictures) hang flat on a wall at eye height;
+  hung groups (pictures) hang flat on a wall at eye height; window groups
+  hang beside a window (curtains) or stand below its sill (radiators), in
+  the room's windows only;
 * free-standing groups (tables with chairs, pillars) keep
   ``furniture_clearance_m`` from walls and from every other piece, so the
   agent can walk around them; they are placed right after the room's main
-  piece (bed, sofa, desk), as they need the most room;
+  piece (bed, sofa, desk), as they need the most room; a group with a
+  ``yaw_deg`` is turned by up to that angle (an armchair angled into the room);
 * flat groups (rugs) may lie anywhere their footprint touches no other part;
 * nothing enters a doorway's keep-out box (the opening, its casings and
   ``doorway_clearance_m`` into each room) nor stands or hangs in front of a
   window;
 * no part of one object overlaps a part of another (touching is allowed).
+
+Parts are boxes or curved solids; every test uses their axis-aligned bounding
+boxes, which for turned pieces is conservative. The traversable map is
+computed from the meshed triangles, so it sees turned footprints exactly.
 
 A group that finds no valid spot in its tries is left out; the plan records
 only what was placed.
@@ -21,13 +28,15 @@ only what was placed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
 from aclkit.recipe import SceneParams
-from pipeline.floorplan import SIDES, SKIRTING_DEPTH_M, FloorPlan, Room
-from pipeline.furniture import Group, TemplateFactory, dining_set, picture_row, pillar_row, single
-from pipeline.geometry import Box, quarter_turn_box, union_box
+from pipeline.floorplan import SIDES, SKIRTING_DEPTH_M, WINDOW_FRAME_M, FloorPlan, Room
+from pipeline.furniture import Group, TemplateFactory, bed_set, desk_set, dining_set, picture_row, pillar_row, single
+from pipeline.geometry import Box, union_box
+from pipeline.shapes import as_solid, rotate_part, turn_part
 
 # The quarter turns that put a template's back (local +y) against each wall.
 TURNS_FOR_SIDE = {"N": 0, "W": 1, "S": 2, "E": 3}
@@ -48,17 +57,21 @@ class PlacedObject:
     parts: list[tuple[Box, str]]  # world boxes and material names
     repeated_parts: dict[str, int] = field(default_factory=dict)
 
-    @property
+    @cached_property
     def bounds(self) -> Box:
         return union_box([b for b, _ in self.parts])
 
 
-def _group_in_frame(group: Group, turns: int) -> list[list[tuple[Box, str]]]:
-    """Member parts of ``group`` turned by ``turns`` and anchored at the origin."""
+def _group_in_frame(group: Group, turns: int, yaw: float = 0.0) -> list[list[tuple[Box, str]]]:
+    """Member parts of ``group`` turned by ``turns`` (and ``yaw`` radians about its centre), anchored at the origin."""
     members = group.member_parts()
-    b = group.bounds
+    if yaw:
+        b = union_box([p for parts in members for p, _ in parts])
+        cx, cy = (b.lo[0] + b.hi[0]) / 2, (b.lo[1] + b.hi[1]) / 2
+        members = [[(rotate_part(as_solid(p), yaw, cx, cy), m) for p, m in parts] for parts in members]
+    b = union_box([p for parts in members for p, _ in parts])
     w, d = b.size[0], b.size[1]
-    return [[(quarter_turn_box(box.translated(-b.lo[0], -b.lo[1]), turns, w, d), m) for box, m in parts]
+    return [[(turn_part(box.translated(-b.lo[0], -b.lo[1]), turns, w, d), m) for box, m in parts]
             for parts in members]
 
 
@@ -72,12 +85,23 @@ class RoomFurnisher:
         self.keep_out = [d.keep_out_box(params.doorway_clearance_m, max(r.height for r in plan.rooms))
                          for d in plan.doorways]
         self.keep_out += [wd.keep_out_box(plan.rooms[wd.room]) for wd in plan.windows]
+        self._frames: dict[tuple[int, int], tuple[Group, list]] = {}  # (group id, turns) -> (group, parts)
 
-    def _ok(self, room: Room, parts: list[tuple[Box, str]], mount: str) -> bool:
+    def _frame(self, group: Group, turns: int) -> list[list[tuple[Box, str]]]:
+        """``_group_in_frame(group, turns)``, computed once per group and turn."""
+        hit = self._frames.get((id(group), turns))
+        if hit is None or hit[0] is not group:
+            hit = (group, _group_in_frame(group, turns))
+            self._frames[(id(group), turns)] = hit
+        return hit[1]
+
+    def _ok(self, room: Room, parts: list[tuple[Box, str]] | None, mount: str, bounds: Box | None = None) -> bool:
+        """Every rule of the module docstring; with ``parts`` None, only those the group's ``bounds`` can decide."""
         # Floor-standing pieces stay clear of the skirting; hung ones sit above it, flat on the wall.
+        mount = "wall" if mount == "window" else mount
         inset = 0.0 if mount == "hung" else SKIRTING_DEPTH_M
         inner = Box((room.x0 + inset, room.y0 + inset, 0.0), (room.x1 - inset, room.y1 - inset, room.height))
-        bounds = union_box([b for b, _ in parts])
+        bounds = union_box([b for b, _ in parts]) if bounds is None else bounds
         if not inner.contains(bounds):
             return False
         if any(bounds.overlaps(k) for k in self.keep_out):
@@ -93,6 +117,8 @@ class RoomFurnisher:
             c = self.params.furniture_clearance_m
             if any(bounds.overlaps_xy(o.bounds, c) for o in self.placed if o.mount == "free"):
                 return False
+        if parts is None:
+            return True
         for o in self.placed:
             if not bounds.overlaps(o.bounds):
                 continue
@@ -100,13 +126,40 @@ class RoomFurnisher:
                 return False
         return True
 
+    def _window_spot(self, room: Room, group: Group, rng: np.random.Generator) -> tuple[str, float] | None:
+        """(side, along-wall start) of a window group beside or below one of the room's windows, or None."""
+        windows = [wd for wd in self.plan.windows if wd.room == room.index]
+        if not windows:
+            return None
+        wd = windows[int(rng.integers(0, len(windows)))]
+        along = union_box([b for parts in self._frame(group, 0) for b, _ in parts]).size[0]
+        reach = WINDOW_FRAME_M + 0.05 + 0.005  # the window's keep-out box, and a little more
+        if group.window_spot == "below":
+            return wd.side, (wd.s_lo + wd.s_hi) / 2 - along / 2
+        left = rng.uniform() < 0.5
+        return wd.side, (wd.s_hi + reach if left else wd.s_lo - reach - along)
+
     def place(self, room: Room, group: Group, rng: np.random.Generator, hang_z: float = 0.0) -> list[PlacedObject]:
         """Try to place ``group`` in ``room``; returns the placed objects (empty when no spot is valid)."""
         for _ in range(PLACEMENT_TRIES):
-            if group.mount in ("wall", "hung"):
+            if group.mount == "window":
+                spot = self._window_spot(room, group, rng)
+                if spot is None:
+                    return []
+                side, s = spot
+                turns = TURNS_FOR_SIDE[side]
+                members = self._frame(group, turns)
+                gb = union_box([b for parts in members for b, _ in parts])
+                along = gb.size[0] if turns % 2 == 0 else gb.size[1]
+                depth = gb.size[1] if turns % 2 == 0 else gb.size[0]
+                o, u, n = room.wall_frame(side)
+                p0, p1 = o + u * s + n * WALL_GAP_M, o + u * (s + along) + n * (WALL_GAP_M + depth)
+                lo = np.minimum(p0, p1)
+                offset = (float(lo[0]), float(lo[1]), 0.0)
+            elif group.mount in ("wall", "hung"):
                 side = SIDES[int(rng.integers(0, 4))]
                 turns = TURNS_FOR_SIDE[side]
-                members = _group_in_frame(group, turns)
+                members = self._frame(group, turns)
                 gb = union_box([b for parts in members for b, _ in parts])
                 along = gb.size[0] if turns % 2 == 0 else gb.size[1]
                 length = room.side_length(side)
@@ -122,12 +175,15 @@ class RoomFurnisher:
                 offset = (float(lo[0]), float(lo[1]), dz)
             else:
                 turns = int(rng.integers(0, 4))
-                members = _group_in_frame(group, turns)
+                yaw = float(np.radians(rng.uniform(-group.yaw_deg, group.yaw_deg))) if group.yaw_deg else 0.0
+                members = _group_in_frame(group, turns, yaw) if yaw else self._frame(group, turns)
                 gb = union_box([b for parts in members for b, _ in parts])
                 sx, sy = gb.size[0], gb.size[1]
                 if sx > room.x1 - room.x0 - 0.1 or sy > room.y1 - room.y0 - 0.1:
                     continue
                 offset = (float(rng.uniform(room.x0, room.x1 - sx)), float(rng.uniform(room.y0, room.y1 - sy)), 0.0)
+            if not self._ok(room, None, group.mount, gb.translated(*offset)):  # cheap: the group's box first
+                continue
             world = [[(b.translated(*offset), m) for b, m in parts] for parts in members]
             flat = [p for parts in world for p in parts]
             if not self._ok(room, flat, group.mount):
@@ -140,6 +196,8 @@ class RoomFurnisher:
                 self.placed.append(obj)
                 out.append(obj)
             return out
+        if group.fallback is not None:
+            return self.place(room, group.fallback, rng, hang_z)
         return []
 
 
@@ -162,24 +220,28 @@ def request_furniture(factory: TemplateFactory, room: Room, rng: np.random.Gener
     wall: list[Group] = []
     free: list[Group] = []
     if program == "bedroom":
-        wall.append(single(p.bed(rng), "wall"))
+        wall.append(bed_set(p, rng) if rng.uniform() < 0.75 else single(p.bed(rng), "wall"))
         wall.append(single(p.cabinet(rng, tall=True), "wall"))
         if big:
-            wall.append(single(p.desk(rng), "wall"))
+            wall.append(desk_set(p, rng))
+        if rng.uniform() < 0.4:  # a reading chair angled into the room
+            free.append(single(p.armchair(rng), "free", yaw_deg=40.0))
     elif program == "living":
         wall.append(single(p.sofa(rng), "wall"))
         wall.append(single(p.shelf(rng), "wall"))
         free.append(single(p.coffee_table(rng), "free"))
+        if rng.uniform() < 0.7:  # an armchair angled into the room
+            free.append(single(p.armchair(rng), "free", yaw_deg=40.0))
         if big:
             wall.append(single(p.cabinet(rng), "wall"))
     elif program == "dining":
         free.append(dining_set(p, rng))
         wall.append(single(p.cabinet(rng), "wall"))
-    else:  # office: identical desks and shelves when repetition is high
-        desk = p.desk(rng)
+    else:  # office: identical desks (with their chairs) and shelves when repetition is high
+        desk = desk_set(p, rng)
         shelf = p.shelf(rng)
         identical = rng.uniform() < p.repetition
-        wall += [single(desk, "wall"), single(desk if identical else p.desk(rng), "wall"), single(shelf, "wall")]
+        wall += [desk, desk if identical else desk_set(p, rng), single(shelf, "wall")]
         if big:
             wall.append(single(shelf if identical else p.shelf(rng), "wall"))
     # A row of identical pillars in a large room (placed before the other free-standing pieces).
@@ -188,6 +250,13 @@ def request_furniture(factory: TemplateFactory, room: Room, rng: np.random.Gener
     # Large rooms get a free-standing table as well.
     if big and program in ("living", "office") and rng.uniform() < 0.6:
         free.append(dining_set(p, rng) if short_side >= 3.3 and rng.uniform() < 0.5 else single(p.coffee_table(rng), "free"))
+    # Curtains beside the room's windows (an identical pair), a radiator below one; rooms without windows skip them.
+    window: list[Group] = []
+    if rng.uniform() < 0.8:
+        curtain = p.curtain(rng)
+        window += [single(curtain, "window"), single(curtain, "window")]
+    if rng.uniform() < 0.6:
+        window.append(single(p.radiator(rng), "window", window_spot="below"))
     # More storage along longer walls; plants and lamps with clutter.
     for _ in range(int(rng.binomial(int(room.area // 6), 0.5))):
         wall.append(single(p.shelf(rng) if rng.uniform() < 0.5 else p.cabinet(rng), "wall"))
@@ -203,7 +272,7 @@ def request_furniture(factory: TemplateFactory, room: Room, rng: np.random.Gener
         hung.append((picture_row(p, rng, 1), float(rng.uniform(1.2, 1.5))))
     flat = [single(p.rug(rng), "flat")] if rng.uniform() < 0.6 else []
     # The room's main piece (bed, sofa, desk) first, then the big free-standing groups (they need the
-    # most room), then the other wall pieces, pictures, and rugs in what is left.
+    # most room), the window pieces, then the other wall pieces, pictures, and rugs in what is left.
     main, rest = (wall[:1], wall[1:]) if program != "dining" else ([], wall)
-    groups = [(g, 0.0) for g in main + free + rest] + hung + [(g, 0.0) for g in flat]
+    groups = [(g, 0.0) for g in main + free + window + rest] + hung + [(g, 0.0) for g in flat]
     return RoomRequest(program, groups)

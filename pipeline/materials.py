@@ -19,9 +19,9 @@ import numpy as np
 
 # Kinds whose colour varies over the surface; the others are plain (textureless).
 TEXTURED_KINDS = frozenset({"wood", "fabric", "tiles", "poster", "rug", "leaf", "books"})
-PLAIN_KINDS = frozenset({"paint", "plastic", "metal", "emitter"})
+PLAIN_KINDS = frozenset({"paint", "plastic", "metal", "emitter", "paper"})
 ROUGHNESS = {"paint": 0.9, "plastic": 0.5, "metal": 0.3, "emitter": 1.0, "wood": 0.6, "fabric": 1.0,
-             "tiles": 0.25, "poster": 0.7, "rug": 1.0, "leaf": 0.8, "books": 0.7}
+             "tiles": 0.25, "poster": 0.7, "rug": 1.0, "leaf": 0.8, "books": 0.7, "paper": 0.8}
 
 
 @dataclass(frozen=True)
@@ -81,24 +81,31 @@ def _mix(c0: tuple[float, float, float], c1: tuple[float, float, float], t: np.n
 
 
 def _wood(m: Material, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    # Planks run along u; each plank (v band) has its own shade and a low-frequency grain.
+    # Planks run along u; each plank (v band) has its own shade, and grain: streaks along u a few centimetres
+    # apart, bent by low-frequency noise (the growth rings of flat-sawn boards), plus a slow variation.
     plank = np.floor(v / m.scale_m)
     shade = _hash01(plank.astype(np.int64), np.zeros_like(plank, dtype=np.int64), m.pattern_seed)
-    grain = value_noise(u * 4.0 + plank * 17.0, v * 25.0, m.pattern_seed + 1)
+    warp = value_noise(u * 2.5 + plank * 17.0, v * 6.0, m.pattern_seed + 2)
+    streak = 0.5 + 0.5 * np.sin(2 * np.pi * (v / 0.045 + 2.2 * warp))  # ~4.5 cm apart: survives 1-2 cm vertices
+    slow = value_noise(u * 4.0 + plank * 17.0, v * 25.0, m.pattern_seed + 1)
     seam = (v / m.scale_m - plank) < 0.06  # a darker gap between planks
-    t = 0.15 + 0.55 * shade + 0.3 * grain
+    t = 0.1 + 0.45 * shade + 0.25 * streak * streak + 0.2 * slow
     rgb = _mix(m.base_rgb, m.accent_rgb, t)
     rgb[seam] *= 0.6
     return rgb
 
 
 def _fabric(m: Material, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    # Plaid: two crossing stripe families plus fibre noise.
+    # A weave seen from a metre or two: a heathered ground (two octaves of noise at a few centimetres, the
+    # visible scale of yarn colour), and by the pattern seed plain (half of them), striped or a soft plaid.
     s = m.scale_m
-    stripes_u = (np.floor(u / (s / 2)) % 2).astype(np.float64)
-    stripes_v = (np.floor(v / (s / 2)) % 2).astype(np.float64)
-    noise = value_noise(u * 30.0, v * 30.0, m.pattern_seed)
-    t = 0.45 * stripes_u + 0.45 * stripes_v + 0.15 * noise
+    heather = 0.6 * value_noise(u / 0.04, v / 0.04, m.pattern_seed) + 0.4 * value_noise(u / 0.11, v / 0.11, m.pattern_seed + 3)
+    style = m.pattern_seed % 4  # 0, 1: plain; 2: stripes; 3: plaid
+    t = 0.45 * heather
+    if style >= 2:  # stripes along v
+        t = t + 0.4 * (np.floor(u / (s / 2)) % 2)
+    if style == 3:  # crossing stripes: plaid
+        t = t + 0.3 * (np.floor(v / (s / 2)) % 2)
     return _mix(m.base_rgb, m.accent_rgb, t)
 
 

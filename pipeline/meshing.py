@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.geometry import Panel
 from pipeline.materials import Material, evaluate, to_uint8
+from pipeline.shapes import Patch
 
 
 @dataclass
@@ -63,9 +64,9 @@ def panel_grid(panel: Panel, spacing: float) -> tuple[np.ndarray, np.ndarray, np
     return verts, uv, faces
 
 
-def build_mesh(object_panels: dict[str, list[Panel]], materials: dict[str, Material],
+def build_mesh(object_panels: dict[str, list[Panel | Patch]], materials: dict[str, Material],
                texture_spacing: float, plain_spacing: float) -> SceneMesh:
-    """Mesh every object's panels, in the dict's order (deterministic)."""
+    """Mesh every object's panels and curved patches (``pipeline.shapes``), in the dict's order (deterministic)."""
     if not (0 < texture_spacing <= plain_spacing):
         raise ValueError(f"need 0 < texture_spacing <= plain_spacing, got {texture_spacing}, {plain_spacing}")
     material_names = sorted(materials)
@@ -77,7 +78,8 @@ def build_mesh(object_panels: dict[str, list[Panel]], materials: dict[str, Mater
             if p.material not in materials:
                 raise ValueError(f"object {name!r}: unknown material {p.material!r}")
             m = materials[p.material]
-            v, uv, f = panel_grid(p, texture_spacing if m.textured else plain_spacing)
+            spacing = texture_spacing if m.textured else plain_spacing
+            v, uv, f = p.mesh(spacing) if isinstance(p, Patch) else panel_grid(p, spacing)
             verts.append(v)
             cols.append(to_uint8(evaluate(m, uv[:, 0], uv[:, 1])))
             faces.append(f + offset)

@@ -25,6 +25,7 @@ from pipeline.furnishing import PlacedObject, RoomFurnisher, request_furniture
 from pipeline.furniture import MaterialLibrary, TemplateFactory
 from pipeline.geometry import Box, Panel, box_panels
 from pipeline.materials import Material
+from pipeline.shapes import Patch, part_surfaces
 
 LIGHT_PANEL_M = 0.5  # side of a square ceiling light
 LIGHT_SPACING_M = 2.6  # about one light per this many metres along each room axis
@@ -63,13 +64,13 @@ class ScenePlan:
     room_programs: list[str]
     similar_rooms: list[tuple[int, int]] = field(default_factory=list)
 
-    def object_panels(self) -> dict[str, list[Panel]]:
+    def object_panels(self) -> dict[str, list[Panel | Patch]]:
         """Every named object's panels: architecture, furniture, light fittings (a fixed order)."""
         out: dict[str, list[Panel]] = dict(self.architecture.panels)
         for name, boxes in self.architecture.boxes.items():
             out[name] = box_object_panels(boxes)
         for obj in self.objects:
-            out[obj.name] = [p for b, m in obj.parts for p in box_panels(b, m, skip_bottom=b.lo[2] <= 1e-9)]
+            out[obj.name] = [p for b, m in obj.parts for p in part_surfaces(b, m)]  # boxes and curved solids
         for r in self.floor.rooms:
             fittings = [lt for lt in self.lights if lt.kind == "ceiling"
                         and r.x0 < lt.center[0] < r.x1 and r.y0 < lt.center[1] < r.y1]

@@ -197,8 +197,11 @@ def test_mesh_vertex_spacing_follows_material_detail(plans):
     plan = plans[0]
     mesh = build_mesh(plan.object_panels(), plan.materials, 0.05, 0.5)
     tri = mesh.vertices[mesh.faces].astype(np.float64)
-    # Longest axis-aligned edge of each triangle (the grid diagonal is not an edge along u or v).
-    edges = np.abs(np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], 1)).max(axis=2).max(axis=1)
+    # Each triangle is half a grid cell: its two shorter edges run along the grid (u and v), the longest is the
+    # cell's diagonal. Curved and turned parts (pipeline.shapes) are refined the same way.
+    lengths = np.sort(np.linalg.norm(np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], 1),
+                                     axis=2), axis=1)
+    edges = lengths[:, 1]
     textured = np.array([plan.materials[mesh.material_names[i]].textured for i in mesh.face_material])
     assert edges[textured].max() <= 0.05 + 1e-6
     assert edges[~textured].max() <= 0.5 + 1e-6
