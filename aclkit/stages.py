@@ -86,7 +86,7 @@ def stages_reading(stages: Sequence[str]) -> set[str]:
 # every later stage it has) on the next `make dataset`, in place. Scenes whose
 # manifest predates this record count as version 1.
 STAGE_VERSIONS: dict[str, int] = {
-    "scene": 1,
+    "scene": 2,  # 2: furniture from curved and bevelled parts, at natural angles (off_axis_area_fraction)
     "scan": 1,
     "render": 1,
     "shade": 1,
