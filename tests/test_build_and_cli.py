@@ -161,15 +161,16 @@ def test_a_stage_built_by_an_older_version_runs_again_with_the_later_ones(tmp_pa
     build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan", "render"))
     scene = out / "scenes" / "tiny-train-00"
     assert runs == ["scan", "render"]
-    assert fileio.read_json(scene / "manifest.json")["stage_versions"] == {"scene": 1, "scan": 1, "render": 1}
-    monkeypatch.setitem(stages.STAGE_VERSIONS, "scan", 2)
+    built = {s: stages.STAGE_VERSIONS[s] for s in ("scene", "scan", "render")}
+    assert fileio.read_json(scene / "manifest.json")["stage_versions"] == built
+    monkeypatch.setitem(stages.STAGE_VERSIONS, "scan", built["scan"] + 1)
     # Asked only for the scene stage, the scene still gets its outdated scan (and the render after it) redone.
     again = build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
     assert [r.status for r in again] == ["upgraded"]
     assert runs == ["scan", "render", "scan", "render"]
     assert fake_builder.read_text().split() == ["tiny-train-00"]  # the scene stage did not run again
-    assert (scene / "scan.txt").read_text() == "scan v2" and is_complete(scene)
-    assert fileio.read_json(scene / "manifest.json")["stage_versions"]["scan"] == 2
+    assert (scene / "scan.txt").read_text() == f"scan v{built['scan'] + 1}" and is_complete(scene)
+    assert fileio.read_json(scene / "manifest.json")["stage_versions"]["scan"] == built["scan"] + 1
     assert [r.status for r in build.build_dataset(recipe_file(tmp_path, train=1, test=0), out,
                                                  stages=("scene",))] == ["skipped"]
 
