@@ -231,7 +231,8 @@ def _scene_in_file() -> dict:
                 out["vertices"] += len(me.vertices)
                 vals = np.zeros(4 * len(me.vertices), np.float32)
                 me.color_attributes["Col"].data.foreach_get("color_srgb", vals)
-                out["color_sum"] = [a + float(b) for a, b in zip(out["color_sum"], vals.reshape(-1, 4)[:, :3].sum(0))]
+                sums = vals.reshape(-1, 4)[:, :3].astype(np.float64).sum(0)  # float32 sums drift on a large mesh
+                out["color_sum"] = [a + float(b) for a, b in zip(out["color_sum"], sums)]
                 if "aclkit_kind" in ob:
                     out["kinds"][ob["aclkit_kind"]] = out["kinds"].get(ob["aclkit_kind"], 0) + 1
             elif ob.type == "LIGHT" and ob.data.type == "AREA":
