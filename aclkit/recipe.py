@@ -82,10 +82,22 @@ class ScanParams:
     keyframe_translation_m: float = 0.5
     keyframe_rotation_deg: float = 60.0
     camera_height: str = "agent"  # "agent" (1 m plane) or "standing" (~1.5 m)
-    coverage_target: float = 0.6  # fraction of the observable surface (pipeline.coverage) seen by some keyframe
+    # Per room: share of its observable surface (pipeline.coverage) some keyframe should see; a room below it
+    # is rescanned with its skipped viewpoints restored (recorded in scan.json). The tour is never cut.
+    coverage_target: float = 0.6
     sparse: bool = True  # also write the every-other-keyframe variant
-    # How the operator walks (pipeline.scan_trajectory).
-    viewpoint_spacing_m: float = 1.5  # places the tour visits, spread over the free space
+    # How the operator walks (pipeline.scan_trajectory): every room (or traversable region) is entered.
+    viewpoint_spacing_m: float = 1.5  # places the tour visits: every free cell of a room this close (geodesic)
+    skip_probability: float = 0.3  # chance that a room's viewpoint other than its most open one is skipped
+    far_radius_m: float = 2.0  # skips keep all but far_area_max_share of the traversable area
+    far_area_max_share: float = 0.1  # within far_radius_m (geodesic) of some keyframe; checked on the result
+    # Frame budget (0: none): fewer keyframes than min_keyframes replan with closer viewpoints; more than
+    # max_keyframes skip more viewpoints inside rooms (never a room, never past the far-area bound).
+    # acl-synthetic asks for 48-62, the paper's 58.0 / 54.45 keyframes per train / test scene.
+    min_keyframes: int = 0
+    max_keyframes: int = 0
+    region_core_clearance_m: float = 0.45  # rooms of a map without a plan: open places split at narrows
+    min_region_m2: float = 1.0  # smaller traversable regions join a neighbour
     clearance_m: float = 0.35  # preferred distance of the path from obstacles
     planning_resolution_m: float = 0.1  # grid of the shortest-path planner
     smoothing_m: float = 0.3  # Gaussian smoothing of the walked path (arc length)
@@ -436,6 +448,13 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     need(c.clearance_m >= 0 and c.smoothing_m >= 0 and c.height_jitter_m >= 0, "scan.clearance_m",
          "must be non-negative")
     need(c.coverage_samples >= 100 and c.coverage_range_m > 0, "scan.coverage_samples", "need >= 100 samples")
+    need(0.0 <= c.skip_probability < 1.0, "scan.skip_probability", "must lie in [0, 1)")
+    need(c.far_radius_m > 0 and 0.0 < c.far_area_max_share <= 1.0, "scan.far_area_max_share",
+         "far_radius_m must be positive and far_area_max_share in (0, 1]")
+    need(c.min_keyframes >= 0 and c.max_keyframes >= 0 and (not c.max_keyframes or c.min_keyframes <= c.max_keyframes),
+         "scan.max_keyframes", "must be >= 0 (0: no budget) and not below min_keyframes")
+    need(c.region_core_clearance_m > 0 and c.min_region_m2 >= 0, "scan.region_core_clearance_m",
+         "must be positive (min_region_m2 non-negative)")
     need(r.width > 0 and r.height > 0 and r.focal_px > 0, "render.width", "image size and focal length must be positive")
     need(r.samples >= 1, "render.samples", "must be >= 1")
     need(r.denoise_prefilter in ("FAST", "ACCURATE"), "render.denoise_prefilter", "must be FAST or ACCURATE")

@@ -87,7 +87,7 @@ def stages_reading(stages: Sequence[str]) -> set[str]:
 # manifest predates this record count as version 1.
 STAGE_VERSIONS: dict[str, int] = {
     "scene": 2,  # 2: furniture from curved and bevelled parts, at natural angles (off_axis_area_fraction)
-    "scan": 1,
+    "scan": 2,  # 2: every room entered; incompleteness inside rooms; per-room records
     "render": 1,
     "shade": 1,
     "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged

@@ -10,13 +10,21 @@ camera at the scan's height, anywhere on the traversable map and looking in
 any direction, can see. (A level camera 1 m above the floor never sees the
 top of a wardrobe or the floor under a bed; counting those would make every
 target unreachable.)
+
+How far the scan's keyframes reach over the floor is measured on the
+traversable map: the *far area* is the traversable area farther than a radius
+(geodesic, along the free space) from every keyframe position.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy import ndimage
 
 from aclkit.conventions import Intrinsics, invert_pose, transform_points
+from aclkit.scene_format import TraversableMap
 
 
 def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -49,23 +57,6 @@ def seen_by(points: np.ndarray, world_from_cam: np.ndarray, depth: np.ndarray, i
     return ok & (d > 0) & (np.abs(d - z) < tolerance)
 
 
-def cumulative_coverage(points: np.ndarray, poses: list[np.ndarray], render_depth, intr: Intrinsics,
-                        max_range: float, tolerance: float) -> np.ndarray:
-    """(len(poses),) coverage after each pose in order; ``render_depth(pose) -> (H, W)`` depth."""
-    seen = np.zeros(len(points), dtype=bool)
-    out = np.empty(len(poses))
-    for i, pose in enumerate(poses):
-        seen |= seen_by(points, pose, render_depth(pose), intr, max_range, tolerance)
-        out[i] = seen.mean()
-    return out
-
-
-def truncate_to_target(cumulative: np.ndarray, target: float) -> int:
-    """Number of leading poses needed to reach ``target`` coverage (all of them if never reached)."""
-    reached = np.nonzero(cumulative >= target)[0]
-    return int(reached[0]) + 1 if len(reached) else len(cumulative)
-
-
 def observable_points(points: np.ndarray, tmap, height: float, render_depth, intr: Intrinsics,
                       max_range: float, tolerance: float, spacing: float = 0.5, headings: int = 12) -> np.ndarray:
     """(N,) bool: points seen from a grid of free positions (every ``spacing`` metres) x ``headings`` yaws."""
@@ -80,3 +71,47 @@ def observable_points(points: np.ndarray, tmap, height: float, render_depth, int
             pose = world_from_cam_look(np.array([xy[0], xy[1], height]), float(yaw))
             seen |= seen_by(points, pose, render_depth(pose), intr, max_range, tolerance)
     return seen
+
+
+@dataclass
+class FarArea:
+    """The traversable area beyond ``radius_m`` (geodesic) of every keyframe position."""
+
+    radius_m: float
+    share: float  # of the traversable area
+    area_m2: float
+    largest_m2: float  # the largest connected far region
+    far: np.ndarray  # (H, W) bool on the traversable map
+    distance: np.ndarray  # (H, W) geodesic metres to the nearest keyframe position (inf off the free space)
+
+
+def far_area(tmap: TraversableMap, positions_xy: np.ndarray, radius_m: float) -> FarArea:
+    """Far area of keyframe positions (N, 2) world metres, on the map's own grid (8-connected geodesics;
+    a position off the free space counts from its nearest free cell)."""
+    from pipeline.scan_trajectory import geodesic_from, snap_to_free
+
+    d = geodesic_from(tmap.free, snap_to_free(tmap, positions_xy), tmap.resolution)
+    far = tmap.free & (d > radius_m)
+    cell = tmap.resolution ** 2
+    labels, n = ndimage.label(far, structure=np.ones((3, 3), dtype=bool))
+    largest = float(np.bincount(labels.ravel())[1:].max()) * cell if n else 0.0
+    total = max(int(tmap.free.sum()), 1)
+    return FarArea(float(radius_m), float(far.sum()) / total, float(far.sum()) * cell, largest, far, d)
+
+
+def point_regions(points: np.ndarray, tmap: TraversableMap, labels: np.ndarray) -> np.ndarray:
+    """(N,) the region (``labels`` (H, W) on the map, -1 off the free space) of the free cell nearest to each
+    point's (x, y): a wall belongs to the room it faces."""
+    rc = tmap.world_to_cell(points[:, :2])
+    h, w = tmap.shape
+    rc[:, 0] = np.clip(rc[:, 0], 0, h - 1)
+    rc[:, 1] = np.clip(rc[:, 1], 0, w - 1)
+    _, (ir, ic) = ndimage.distance_transform_edt(labels < 0, return_indices=True)
+    return labels[ir[rc[:, 0], rc[:, 1]], ic[rc[:, 0], rc[:, 1]]]
+
+
+def seen_mask(points: np.ndarray, poses: list[np.ndarray], render_depth, intr: Intrinsics,
+              max_range: float, tolerance: float) -> np.ndarray:
+    """(len(poses), N) bool: which points each pose sees."""
+    return np.array([seen_by(points, pose, render_depth(pose), intr, max_range, tolerance) for pose in poses]
+                    ).reshape(len(poses), len(points))

@@ -34,10 +34,13 @@ def stage_scene(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
 
 
 def stage_scan(spec: SceneSpec, recipe_file: Path, work: Path) -> str | None:
-    """Plan the basis scan (no bpy): trajectory, keyframes, coverage."""
-    from pipeline.basis_scan import plan_basis_scan
+    """Plan the basis scan (no bpy): rooms, trajectory, keyframes, coverage; fails when a room gets no keyframe."""
+    from pipeline.basis_scan import ScanFailed, plan_basis_scan
 
-    plan = plan_basis_scan(work, recipes.load_recipe(recipe_file), spec.seed)
+    try:
+        plan = plan_basis_scan(work, recipes.load_recipe(recipe_file), spec.seed)
+    except ScanFailed as e:
+        return str(e)
     return None if plan["keyframes"] else "the scan plan has no keyframes"
 
 

@@ -1,4 +1,5 @@
-"""Basis scan planning: a smooth walk in free space, threshold keyframes, measured coverage."""
+"""Basis scan planning: a smooth walk in free space, threshold keyframes, measured coverage (see also
+test_scan_rooms.py: every room entered, the far-area bound, failures)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from aclkit.recipe import ScanParams, load_recipe
 from aclkit.scene_format import SceneLayout, TraversableMap, write_traversable_map
 from aclkit.synthetic import box_room
 from pipeline.basis_scan import plan_basis_scan
-from pipeline.coverage import sample_surface, seen_by, truncate_to_target
+from pipeline.coverage import sample_surface, seen_by
 from pipeline.scan_trajectory import plan_trajectory, select_keyframes, sparse_keyframes
 
 RES = 0.05
@@ -119,11 +120,6 @@ def test_surface_samples_are_uniform_by_area():
     assert floor == pytest.approx(12 / total, abs=0.01)
 
 
-def test_truncation_to_the_target():
-    cum = np.array([0.2, 0.5, 0.79, 0.81, 0.9])
-    assert truncate_to_target(cum, 0.8) == 4 and truncate_to_target(cum, 0.95) == 5
-
-
 @pytest.fixture(scope="module")
 def box_scene(tmp_path_factory):
     """A scene folder with a 4 x 3 m box room: mesh and a traversable map 0.3 m from the walls."""
@@ -140,17 +136,19 @@ def box_scene(tmp_path_factory):
     return layout, load_recipe(recipe_path)
 
 
-def test_plan_basis_scan_reaches_the_target_then_stops(box_scene):
+def test_plan_basis_scan_records_rooms_coverage_and_the_far_area(box_scene):
     layout, recipe = box_scene
     plan = plan_basis_scan(layout.root, recipe, seed=11)
     assert plan["stream"] == "seq-50cm-60deg" and plan["sparse_stream"] == "seq-50cm-60deg-sparse"
-    assert plan["coverage"] >= 0.6 or len(plan["keyframes"]) == plan["keyframes_full_tour"]
-    assert len(plan["keyframes"]) <= plan["keyframes_full_tour"]
-    assert plan["coverage_full_tour"] >= plan["coverage"]
-    if len(plan["keyframes"]) > 1:
-        # Truncated right after the target: one keyframe fewer would not have reached it.
-        assert plan["coverage"] < 1.0
     assert plan["sparse_keyframes"] == [k["name"] for k in plan["keyframes"][::2]]
+    # No scene.yaml: the rooms are the traversable map's regions (one box room: one region).
+    assert plan["rooms_from"] == "traversable map" and len(plan["rooms"]) == 1
+    room = plan["rooms"][0]
+    assert room["keyframes"] == len(plan["keyframes"]) and {k["room"] for k in plan["keyframes"]} == {0}
+    assert 0.0 < room["coverage"] <= 1.0 and room["observable_points"] > 0 and room["viewpoints"] >= 1
+    assert 0.0 < plan["coverage"] <= 1.0 and plan["coverage"] == pytest.approx(room["coverage"], abs=1e-3)
+    assert plan["far_area"]["share"] <= plan["far_area"]["max_share"] and plan["far_area"]["radius_m"] == 2.0
+    assert plan["trajectory_length_m"] > 0 and len(plan["viewpoints"]) == room["viewpoints"]
     for k in plan["keyframes"]:
         pose = np.array(k["world_from_cam"])
         assert 0.2 < pose[0, 3] < 3.8 and 0.2 < pose[1, 3] < 2.8

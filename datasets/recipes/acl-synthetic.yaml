@@ -24,6 +24,10 @@ scan:
   keyframe_translation_m: 0.5
   keyframe_rotation_deg: 60.0
   coverage_target: 0.6
+  # Frame budget: the paper's scans hold 58.0 keyframes per train and 54.45 per test scene (supplement,
+  # Table 6) whatever the scene's size (benchmarks/results/scan_coverage.json).
+  min_keyframes: 48
+  max_keyframes: 62
 render:
   width: 640
   height: 480
