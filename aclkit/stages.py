@@ -93,7 +93,7 @@ STAGE_VERSIONS: dict[str, int] = {
     "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged
     "qa": 2,  # 2: the report is keyed on the stream's checksum; frames outvoted by their overlaps fail by name
     "relocaliser": 1,
-    "uncertainty": 2,  # 2: lattice format 2 with the stop rules' evidence
+    "uncertainty": 3,  # 2: lattice format 2 with the stop rules' evidence; 3: U_cd from the scene model
 }
 
 

@@ -37,8 +37,10 @@ from aclkit.scene_format import SceneLayout, TraversableMap, read_traversable_ma
 LATTICE_FORMAT = "aclkit-pose-lattice"
 # 2: optional stop-rule evidence (``LatticeStopEvidence``). Version-1 lattices still read (without it): they
 # serve the paper's stop rule; a rule that needs the evidence names the file and asks for a rebuild.
-LATTICE_VERSION = 2
-READABLE_LATTICE_VERSIONS = (1, 2)
+# 3: the scene-model frames' errors (``model_error_*``), from which the stage computes U_cd as the paper does;
+# the stop-rule evidence measured only where the reference overlap lets a rule that reads it fire.
+LATTICE_VERSION = 3
+READABLE_LATTICE_VERSIONS = (1, 2, 3)
 LATTICE_FILE = "lattice.npz"
 CAMERA_DRIVEN_FILE = "camera_driven.npy"
 WORLD_DRIVEN_FILE = "world_driven.npy"
@@ -73,7 +75,9 @@ class LatticeStopEvidence:
 
     N nodes x K headings, R = MAX_HYPOTHESES - 1 rivals (hypotheses 1..3 of the frame).
     measured_below: the refined U_cu and the rivals were measured where hypothesis 0's U_cu (deg and cm)
-        is strictly below this (the stop candidates of every rule with thresholds up to it).
+        is strictly below this (the stop candidates of every rule with thresholds up to it) ...
+    measured_min_overlap: ... and its reference overlap is at least this (0: whatever the overlap; lattice
+        version 3 measures from the least overlap a rule that reads the evidence asks).
     reference_overlap, source_overlap: (N, K) float32 in [0, 1] of hypothesis 0's registration (0 when
         there is none or it failed).
     refined_deg, refined_cm: (N, K) float32 U_cu of hypothesis 0 on the refining ICP configuration; NaN
@@ -93,6 +97,7 @@ class LatticeStopEvidence:
     rival_overlap: np.ndarray
     rival_separation_deg: np.ndarray
     rival_separation_cm: np.ndarray
+    measured_min_overlap: float = 0.0
 
     ARRAYS = ("reference_overlap", "source_overlap", "refined_deg", "refined_cm", "rival_deg", "rival_cm",
               "rival_overlap", "rival_separation_deg", "rival_separation_cm")
@@ -119,9 +124,12 @@ class PoseLattice:
     """Relocaliser results on a lattice of traversable positions x uniformly spaced headings.
 
     N nodes, K headings (yaw_k = 2 pi k / K, the ``PlanarPose`` yaw; camera
-    at 1 m, level). Frames were rendered with the scene's fast renderer at the
-    intrinsics of its dense basis stream and localised with the adapted
-    relocaliser (``FAST_QUERY`` settings).
+    at 1 m, level). Every lattice pose is rendered twice at the intrinsics of
+    the scene's dense basis stream and each frame localised with the adapted
+    relocaliser (``FAST_QUERY`` settings): from the world (the scene's fast
+    renderer: what the camera would see there; every array but ``model_*``)
+    and from the scene model D_scene fused from the basis stream (``model_*``:
+    what the scene's own reconstruction predicts; the paper's U_cd frames).
 
     positions: (N, 2) float64 world x, y (metres) of the nodes.
     headings: (K,) float64 radians.
@@ -135,6 +143,8 @@ class PoseLattice:
     seen_wd_mean: optional (N, K) float32 mean U_wd of the world-driven points the frame sees
         (NaN when it sees none); used to measure the agreement of U_cd and U_wd.
     stop: optional ``LatticeStopEvidence`` (version 2; None: only the paper's stop rule can be replayed).
+    model_error_deg, model_error_cm: optional (N, K) float32 error of hypothesis 0 of the frame rendered
+        from the scene model (inf when it has no estimate; version 3).
     """
 
     positions: np.ndarray
@@ -148,6 +158,8 @@ class PoseLattice:
     cu_cm: np.ndarray
     seen_wd_mean: np.ndarray | None = None
     stop: LatticeStopEvidence | None = None
+    model_error_deg: np.ndarray | None = None
+    model_error_cm: np.ndarray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -164,13 +176,26 @@ class PoseLattice:
         k = self.n_headings
         return int(np.argmin(d2)), int(round(wrap_yaw(yaw) / (2.0 * math.pi / k))) % k
 
-    def success(self, cm: float = 5.0, deg: float = 5.0) -> np.ndarray:
-        """(N, K) bool: hypothesis 0 within ``cm`` and ``deg`` of the truth (both strictly below)."""
-        return (self.error_cm < cm) & (self.error_deg < deg)
+    @property
+    def has_model_frames(self) -> bool:
+        return self.model_error_deg is not None
 
-    def camera_driven(self, cm: float = 5.0, deg: float = 5.0) -> np.ndarray:
-        """(N,) float64 U_cd of every node: 1 - the fraction of its K frames localised within cm / deg."""
-        return 1.0 - self.success(cm, deg).mean(axis=1)
+    def success(self, cm: float = 5.0, deg: float = 5.0, frames: str = "world") -> np.ndarray:
+        """(N, K) bool: hypothesis 0 of the ``frames`` ("world" or "model") within ``cm`` and ``deg`` of the
+        truth (both strictly below)."""
+        if frames == "world":
+            return (self.error_cm < cm) & (self.error_deg < deg)
+        if frames == "model":
+            if not self.has_model_frames:
+                raise ValueError("this lattice has no scene-model frames (a lattice before version 3)")
+            return (self.model_error_cm < cm) & (self.model_error_deg < deg)
+        raise ValueError(f"frames must be 'world' or 'model', got {frames!r}")
+
+    def camera_driven(self, cm: float = 5.0, deg: float = 5.0, frames: str = "model") -> np.ndarray:
+        """(N,) float64 U_cd of every node: 1 - the fraction of its K frames localised within cm / deg.
+        ``frames="model"`` is the paper's U_cd (frames rendered from D_scene); "world" is the same from
+        what the camera sees (the lattice's observations), for comparison and for made-up scenes."""
+        return 1.0 - self.success(cm, deg, frames).mean(axis=1)
 
 
 def check_lattice(lat: PoseLattice, where: Path | str) -> PoseLattice:
@@ -194,6 +219,10 @@ def check_lattice(lat: PoseLattice, where: Path | str) -> PoseLattice:
               "cu_deg": ((n, k), np.float32), "cu_cm": ((n, k), np.float32)}
     if lat.seen_wd_mean is not None:
         shapes["seen_wd_mean"] = ((n, k), np.float32)
+    need((lat.model_error_deg is None) == (lat.model_error_cm is None),
+         "model_error_deg, model_error_cm: give both or neither")
+    if lat.has_model_frames:
+        shapes["model_error_deg"] = shapes["model_error_cm"] = ((n, k), np.float32)
     for name, (shape, dtype) in shapes.items():
         a = getattr(lat, name)
         need(isinstance(a, np.ndarray) and a.shape == shape and a.dtype == dtype,
@@ -216,6 +245,13 @@ def check_lattice(lat: PoseLattice, where: Path | str) -> PoseLattice:
     if lat.seen_wd_mean is not None:
         s = lat.seen_wd_mean
         need(bool(np.all(np.isnan(s) | ((s >= 0) & (s <= 1)))), "seen_wd_mean: values outside [0, 1] (or NaN)")
+    if lat.has_model_frames:
+        for name in ("model_error_deg", "model_error_cm"):
+            a = getattr(lat, name)
+            need(bool(np.all(np.isposinf(a) | (np.isfinite(a) & (a >= 0)))),
+                 f"{name}: must be >= 0, or inf where the frame has no estimate")
+        need(bool(np.all(np.isposinf(lat.model_error_deg) == np.isposinf(lat.model_error_cm))),
+             "model_error_deg, model_error_cm: inf in one but not the other")
     if lat.stop is not None:
         _check_stop_evidence(lat, where, need)
     return lat
@@ -226,6 +262,8 @@ def _check_stop_evidence(lat: PoseLattice, where: Path | str, need) -> None:
     r = MAX_HYPOTHESES - 1
     need(math.isfinite(st.measured_below) and 0 < st.measured_below <= CU_NONE,
          f"stop.measured_below: {st.measured_below} must lie in (0, {CU_NONE}]")
+    need(0.0 <= st.measured_min_overlap <= 1.0, f"stop.measured_min_overlap: {st.measured_min_overlap} "
+                                                "must lie in [0, 1]")
     for name in LatticeStopEvidence.ARRAYS:
         a = getattr(st, name)
         shape = (n, k, r) if name.startswith("rival_") else (n, k)
@@ -235,11 +273,13 @@ def _check_stop_evidence(lat: PoseLattice, where: Path | str, need) -> None:
         a = getattr(st, name)
         need(bool(np.all(np.isnan(a) | ((a >= 0) & (a <= 1)))) and
              (name == "rival_overlap" or not np.isnan(a).any()), f"stop_{name}: values outside [0, 1]")
-    measured = (lat.cu_deg < st.measured_below) & (lat.cu_cm < st.measured_below)
+    measured = ((lat.cu_deg < st.measured_below) & (lat.cu_cm < st.measured_below)
+                & (st.reference_overlap >= st.measured_min_overlap))
     for name in ("refined_deg", "refined_cm"):
         a = getattr(st, name)
         need(bool(np.all(np.isnan(a) == ~measured)), f"stop_{name}: must be given exactly where hypothesis 0's "
-                                                     f"U_cu is below {st.measured_below} (NaN elsewhere)")
+                                                     f"U_cu is below {st.measured_below} and its reference "
+                                                     f"overlap at least {st.measured_min_overlap} (NaN elsewhere)")
         need(bool(np.all(np.isnan(a) | ((a >= 0) & (a <= CU_NONE)))), f"stop_{name}: values outside [0, {CU_NONE}]")
     has_rival = measured[..., None] & (np.arange(r)[None, None, :] < (lat.n_hypotheses[..., None] - 1))
     for name in ("rival_deg", "rival_cm", "rival_overlap", "rival_separation_deg", "rival_separation_cm"):
@@ -260,8 +300,11 @@ def write_lattice(scene_dir: Path | str, lat: PoseLattice, meta: dict[str, Any])
               "cu_deg": lat.cu_deg, "cu_cm": lat.cu_cm}
     if lat.seen_wd_mean is not None:
         arrays["seen_wd_mean"] = lat.seen_wd_mean
+    if lat.has_model_frames:
+        arrays["model_error_deg"], arrays["model_error_cm"] = lat.model_error_deg, lat.model_error_cm
     if lat.stop is not None:
         arrays["stop_measured_below"] = np.array(float(lat.stop.measured_below))
+        arrays["stop_measured_min_overlap"] = np.array(float(lat.stop.measured_min_overlap))
         arrays.update({f"stop_{name}": getattr(lat.stop, name) for name in LatticeStopEvidence.ARRAYS})
     fileio.write_npz(path, arrays, compressed=True)
     return path
@@ -283,10 +326,14 @@ def _load_lattice(path: Path) -> tuple[PoseLattice, dict[str, Any]]:
         stop = None
         if "stop_measured_below" in z.files:
             stop = LatticeStopEvidence(float(z["stop_measured_below"]),
-                                       *(z[f"stop_{name}"] for name in LatticeStopEvidence.ARRAYS))
+                                       *(z[f"stop_{name}"] for name in LatticeStopEvidence.ARRAYS),
+                                       measured_min_overlap=float(z["stop_measured_min_overlap"])
+                                       if "stop_measured_min_overlap" in z.files else 0.0)
         lat = PoseLattice(z["positions"], z["headings"], float(z["spacing_m"]), z["hypotheses"],
                           z["n_hypotheses"], z["error_deg"], z["error_cm"], z["cu_deg"], z["cu_cm"],
-                          z["seen_wd_mean"] if "seen_wd_mean" in z.files else None, stop)
+                          z["seen_wd_mean"] if "seen_wd_mean" in z.files else None, stop,
+                          *((z["model_error_deg"], z["model_error_cm"]) if "model_error_deg" in z.files
+                            else (None, None)))
     return check_lattice(lat, path), meta
 
 

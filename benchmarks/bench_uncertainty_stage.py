@@ -1,6 +1,7 @@
-"""The whole ``uncertainty`` stage on one acl-synthetic scene, against the 10-minute target.
+"""The whole ``uncertainty`` stage on one acl-synthetic scene, against the 3-minute target.
 
-Scene: ``acl-synthetic-test-00`` when it is complete with its scene model and
+Scene: ``$ACL_BENCH_SCENE`` (an acl-synthetic scene folder) if set, else
+``acl-synthetic-test-00`` when it is complete with its scene model and
 relocaliser, else ``acl-synthetic-train-00`` (the settings say which), copied
 to a temporary folder without its Blender file; a copy lacking the model or
 the relocaliser gets them from their own stages first (timed separately, not
@@ -21,16 +22,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from aclkit import fileio
 from orchestrate import build
 from aclkit.recipe import REPO_ROOT, load_recipe, scene_specs
 from aclkit.scene_format import SceneLayout, verify_manifest
 
 DATASET = REPO_ROOT / "data" / "acl-synthetic"
 CANDIDATES = ("acl-synthetic-test-00", "acl-synthetic-train-00")
-TARGET_S = 600.0
+TARGET_S = 180.0  # issue 27: U_wd, the U_cd lattice with its stop-rule evidence and scene-model frames, starts
 
 
 def _pick_scene() -> tuple[str, Path]:
+    if os.environ.get("ACL_BENCH_SCENE"):  # a scene folder of acl-synthetic (its id from scene.yaml)
+        root = Path(os.environ["ACL_BENCH_SCENE"])
+        return str(fileio.read_yaml(root / "scene.yaml")["scene_id"]), root
     for scene_id in CANDIDATES:
         root = DATASET / "scenes" / scene_id
         if root.is_dir() and not verify_manifest(root):
@@ -87,6 +92,8 @@ def run() -> dict:
         "u_cd_cell_mean": {"value": round(cd["u_cd_cell_mean"], 3), "unit": ""},
         "u_wd_mean": {"value": round(wd["u_wd_mean"], 3), "unit": ""},
         "agreement_pearson_r": {"value": round(info["agreement"].get("pearson_r", float("nan")), 3), "unit": ""},
+        **{f"u_cd_world_vs_model_{k}": {"value": round(v, 3), "unit": ""}
+           for k, v in (cd.get("world_vs_model") or {}).items() if isinstance(v, float)},
         "test_start_qualifying_fraction": {"value": round(info["test_starts"]["qualifying_fraction"], 3),
                                            "unit": "of the traversable area"},
     }
@@ -95,6 +102,7 @@ def run() -> dict:
         "metrics": metrics,
         "settings": {"scene": scene_id, "scene_split": spec.split, "params": info["params"],
                      "workers": info["workers"], "prepared_in_copy": prepared, "fast_renderer_mesh": mesh,
+                     "u_cd_rendered_from": cd.get("rendered_from"),
                      "load_average_1min": {"start": load_start, "end": load_end},
                      "icp_errors": lat.get("icp_errors"), "agreement": info["agreement"],
                      "icp_confident_precision": lat["icp_confident_precision"]},

@@ -417,6 +417,17 @@ def test_stop_rule_choice_in_cached_mode(toy, tmp_path):
         EnvConfig(stop_rule="magic")
     with pytest.raises(FormatError, match="measured below 20"):
         ActiveLocalizationEnv([same_pose.root], stop_rule="ambiguity", stop_cm=25.0)
+    # Evidence gated on a larger reference overlap than the rule asks cannot serve it (nor can it the
+    # rule's candidates with overlaps between the two).
+    gated = tmp_path / "gated"
+    shutil.copytree(same_pose.root, gated)
+    lat = uf.read_lattice(gated)
+    lat.stop.measured_min_overlap = 0.9
+    uf.write_lattice(gated, lat, {"generator": "gated above the ambiguity rule's overlap"})
+    with pytest.raises(FormatError, match="reference overlap is at least 0.9 only"):
+        ActiveLocalizationEnv([gated], stop_rule="ambiguity")
+    _, _, term, _, _ = two_turns(SceneLayout(gated), "checked")  # reads no extra evidence: served
+    assert term
 
 
 def test_stop_rule_names_match_the_rules():

@@ -32,7 +32,7 @@ def live_scene(tmp_path_factory):
     tmap = read_traversable_map(layout.traversable_map)
     lat = oracle_lattice(tmap, spacing=0.5)
     uf.write_lattice(root, lat, {"oracle": True})
-    u = fill_camera_driven(tmap, lat.positions, lat.camera_driven())
+    u = fill_camera_driven(tmap, lat.positions, lat.camera_driven(frames="world"))
     uf.write_camera_driven(root, u)
     rng = np.random.default_rng(0)
     pts = np.c_[rng.uniform(0, 6, 512), rng.uniform(0, 3, 512), rng.uniform(0, 2.5, 512), rng.uniform(0, 1, 512)]

@@ -77,6 +77,14 @@ def test_camera_driven_map_follows_the_lattice(built, scene):
     assert np.all(tmap.is_free(lat.positions))
     # Every traversable cell holds the U_cd of its nearest node (what the cached environment snaps to).
     node_u = lat.camera_driven(SMALL.lambda_cd_cm, SMALL.lambda_cd_deg)
+    # ... the paper's U_cd: from the frames rendered from the scene model (lattice version 3)
+    assert lat.has_model_frames
+    assert np.array_equal(node_u, 1.0 - ((lat.model_error_cm < SMALL.lambda_cd_cm)
+                                         & (lat.model_error_deg < SMALL.lambda_cd_deg)).mean(axis=1))
+    assert built["camera_driven"]["rendered_from"] == "model/mesh.ply"
+    cmp = built["camera_driven"]["world_vs_model"]
+    assert cmp["u_cd_model_mean"] == pytest.approx(node_u.mean())
+    assert 0.0 <= cmp["frame_agreement"] <= 1.0 and cmp["nodes"] == lat.n_nodes
     rc = np.argwhere(tmap.free)
     for r, c in rc[:: max(1, len(rc) // 200)]:
         x, y = tmap.cell_to_world(np.array([[r, c]]))[0]
@@ -93,7 +101,7 @@ def test_camera_driven_map_follows_the_lattice(built, scene):
     # The stop-rule evidence (lattice version 2): refined U_cu and rivals exactly for the candidates (the
     # reader's check), overlaps of a correct estimate high, the refined U_cu of one close to its U_cu.
     st = lat.stop
-    assert st is not None and uf.read_lattice_meta(scene)["version"] == 2
+    assert st is not None and uf.read_lattice_meta(scene)["version"] == 3
     good = (lat.cu_cm < 5) & (lat.cu_deg < 5) & (lat.error_cm < 5) & (lat.error_deg < 5)
     assert good.any() and np.median(st.reference_overlap[good]) > 0.8
     assert np.median(np.abs(st.refined_cm[good] - lat.cu_cm[good])) < 2.0
@@ -103,6 +111,30 @@ def test_camera_driven_map_follows_the_lattice(built, scene):
     for name in ("camera_driven.png", "world_driven.png", "agreement.png", "info.json"):
         assert (scene / "uncertainty" / name).stat().st_size > 0
     assert not list((scene / "uncertainty").glob(".*")), "work-item caches must be gone after a finished stage"
+
+
+def test_camera_driven_comes_from_the_scene_model_and_observations_from_the_world(built, scene, tmp_path):
+    """A scene model without colour (a scan whose colours were lost) localises nowhere, so U_cd rises to 1,
+    while the lattice's observations (rendered from the world) and their estimates stay exactly the same."""
+    import open3d as o3d
+
+    grey = tmp_path / scene.name
+    shutil.copytree(scene, grey, ignore=shutil.ignore_patterns("uncertainty", "test_starts.txt"))
+    shutil.copytree(scene / "uncertainty", grey / "uncertainty", ignore=shutil.ignore_patterns("lattice.npz"))
+    path = SceneLayout(grey).scene_model / "mesh.ply"
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.full((len(mesh.vertices), 3), 0.5))
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    info = um.build_uncertainty(grey, SMALL, seed=SEED, workers=1)
+    assert info["reused"] == {"world_driven": True, "lattice": False}  # the lattice's inputs changed
+    before, after = uf.read_lattice(scene), uf.read_lattice(grey)
+    # (U_cu changes: its reference is the scene model, by design; the relocaliser's results do not)
+    for name in ("hypotheses", "n_hypotheses", "error_deg", "error_cm"):
+        assert np.array_equal(getattr(before, name), getattr(after, name), equal_nan=True), name
+    assert before.camera_driven().mean() < 0.9
+    assert after.camera_driven().mean() > 0.95
+    assert info["camera_driven"]["world_vs_model"]["u_cd_world_mean"] == pytest.approx(
+        before.camera_driven(frames="world").mean())
 
 
 def test_test_starts_obey_the_distance_rule_and_are_deterministic(built, scene):
@@ -363,8 +395,8 @@ def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch
     lat.stop = _tiny_stop_evidence(lat)
     uf.write_lattice(tmp_path, lat, {"key": "x"})
     back = uf.read_lattice(tmp_path)
-    assert uf.read_lattice_meta(tmp_path)["version"] == uf.LATTICE_VERSION == 2
-    assert back.stop is not None and back.stop.measured_below == 20.0
+    assert uf.read_lattice_meta(tmp_path)["version"] == uf.LATTICE_VERSION == 3
+    assert back.stop is not None and back.stop.measured_below == 20.0 and back.stop.measured_min_overlap == 0.0
     for name in uf.LatticeStopEvidence.ARRAYS:
         np.testing.assert_array_equal(getattr(back.stop, name), getattr(lat.stop, name))
     # Evidence where hypothesis 0 was no candidate (or missing where it was) is refused.
@@ -375,13 +407,39 @@ def test_lattice_stop_evidence_round_trip_and_old_versions(tmp_path, monkeypatch
     rival[2, 2, 0] = 1.0  # frame (2, 2) has one hypothesis: no rival to have been checked
     with pytest.raises(FormatError, match="stop_rival_cm"):
         uf.write_lattice(tmp_path, dataclasses.replace(lat, stop=dataclasses.replace(lat.stop, rival_cm=rival)), {})
+    # Gated on the reference overlap (version 3): frame (2, 3), a candidate by its U_cu but with a reference
+    # overlap of 0.5, must then carry no evidence.
+    ov = lat.stop.reference_overlap.copy()
+    ov[2, 3] = 0.5
+    gated = dataclasses.replace(lat.stop, reference_overlap=ov, measured_min_overlap=0.8)
+    with pytest.raises(FormatError, match="stop_refined_deg.*overlap at least 0.8"):
+        uf.write_lattice(tmp_path, dataclasses.replace(lat, stop=gated), {})
+    gated.refined_deg = gated.refined_deg.copy()
+    gated.refined_cm = gated.refined_cm.copy()
+    gated.refined_deg[2, 3] = gated.refined_cm[2, 3] = np.nan
+    uf.write_lattice(tmp_path, dataclasses.replace(lat, stop=gated), {"key": "gated"})
+    assert uf.read_lattice(tmp_path).stop.measured_min_overlap == pytest.approx(0.8)
+    # The scene-model frames' errors (version 3) round-trip; both or neither, inf in both or neither.
+    model = dataclasses.replace(lat, model_error_deg=lat.error_deg * 2, model_error_cm=lat.error_cm + 1)
+    uf.write_lattice(tmp_path, model, {"key": "model"})
+    back = uf.read_lattice(tmp_path)
+    np.testing.assert_array_equal(back.model_error_cm, model.model_error_cm)
+    assert np.array_equal(back.camera_driven(frames="model"), 1.0 - model.success(frames="model").mean(axis=1))
+    with pytest.raises(FormatError, match="both or neither"):
+        uf.write_lattice(tmp_path, dataclasses.replace(lat, model_error_deg=lat.error_deg), {})
+    one_inf = model.model_error_cm.copy()
+    one_inf[np.isinf(one_inf)] = 3.0
+    with pytest.raises(FormatError, match="inf in one but not the other"):
+        uf.write_lattice(tmp_path, dataclasses.replace(model, model_error_cm=one_inf), {})
+    with pytest.raises(ValueError, match="no scene-model frames"):
+        lat.camera_driven()
     # A version-1 lattice (no evidence) still reads, without evidence; an unknown version is named.
     monkeypatch.setattr(uf, "LATTICE_VERSION", 1)
     uf.write_lattice(tmp_path, _tiny_lattice(), {"key": "old"})
     assert uf.read_lattice(tmp_path).stop is None
-    monkeypatch.setattr(uf, "LATTICE_VERSION", 3)
+    monkeypatch.setattr(uf, "LATTICE_VERSION", 4)
     uf.write_lattice(tmp_path, _tiny_lattice(), {"key": "future"})
-    with pytest.raises(FormatError, match="version 3") as e:
+    with pytest.raises(FormatError, match="version 4") as e:
         uf.read_lattice(tmp_path)
     assert e.value.path == uf.lattice_path(tmp_path)
 

@@ -329,6 +329,11 @@ def check_lattice_serves(root: str, config: EnvConfig) -> None:
         raise FormatError(lattice_path(root), f"stop-rule evidence was measured below {stop.measured_below:g} only; "
                                               f"stop_cm / stop_deg must not exceed it for stop_rule="
                                               f"{config.stop_rule!r}")
+    rule = stop_rule(config)
+    if rule.needs_extra and rule.min_reference_overlap < stop.measured_min_overlap:
+        raise FormatError(lattice_path(root), f"stop-rule evidence was measured where the reference overlap is "
+                                              f"at least {stop.measured_min_overlap:g} only; stop_rule="
+                                              f"{config.stop_rule!r} asks {rule.min_reference_overlap:g}")
 
 
 # ------------------------------------------------------------------- perception

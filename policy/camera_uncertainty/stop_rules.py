@@ -177,9 +177,13 @@ AMBIGUITY_RULE = StopRule(min_reference_overlap=0.8, refine=REFINE_ICP, check_ri
 # The rules by name (policy.agent.env.EnvConfig.stop_rule).
 STOP_RULES = {"paper": PAPER_RULE, "checked": CHECKED_RULE, "ambiguity": AMBIGUITY_RULE}
 # Where evidence is stored for later scoring (the analysis's rows, the pose lattice), the refined U_cu and
-# the rivals are measured for every estimate with U_cu below this, whatever its overlaps: any rule with
-# thresholds up to it can then be decided from what is stored.
+# the rivals are measured for every estimate with U_cu below this: any rule with thresholds up to it can
+# then be decided from what is stored. The analysis measures them whatever the overlaps (it studies them);
+# the pose lattice only where the reference overlap also reaches STOP_EVIDENCE_MIN_OVERLAP, the least any
+# rule that reads the extra evidence asks: elsewhere no such rule can fire (about half of the candidates
+# of an acl-synthetic lattice fail it; ``benchmarks/results/lattice_frame.json``).
 STOP_EVIDENCE_BELOW = 20.0
+STOP_EVIDENCE_MIN_OVERLAP = min(r.min_reference_overlap for r in STOP_RULES.values() if r.needs_extra)
 
 
 @dataclass(frozen=True)
@@ -199,7 +203,7 @@ def lattice_stop_evidence(stop, node: int, heading: int, uncertainty: CameraUnce
         d, c = float(stop.refined_deg[node, heading]), float(stop.refined_cm[node, heading])
         refined = CameraUncertainty(d, c, max(d, c) < ICP_FAILED.rotation_deg)
     rivals = None
-    if refined is not None:  # measured together
+    if refined is not None:  # measured together (where not, a rule that needs them cannot fire: ``candidate``)
         rivals = []
         for r in range(stop.rival_deg.shape[2]):
             d, c = float(stop.rival_deg[node, heading, r]), float(stop.rival_cm[node, heading, r])

@@ -93,8 +93,13 @@ class RelocaliserConfig:
 
 
 # A faster query setting, measured against the defaults in benchmarks/bench_relocaliser.py:
-# a stride-8 query grid (4800 keypoints at 640x480) and 256 instead of 1024 hypotheses.
-FAST_QUERY = RelocaliserConfig(query_keypoint_step=8, ransac=RansacConfig(max_hypotheses=256))
+# a stride-8 query grid (4800 keypoints at 640x480), 256 instead of 1024 hypotheses, and at most 1000
+# instead of 6000 sampling attempts per hypothesis. The cap matters in hard frames, where most draws
+# fail the checks and a query spent most of its time in draws that end without a hypothesis: on 360
+# acl-synthetic lattice frames it cut the query's CPU time 2.2x with no loss (53.1 % within 5 cm / 5 deg
+# against 51.7 %, 21 verdicts changed; benchmarks/results/lattice_frame.json).
+FAST_QUERY = RelocaliserConfig(query_keypoint_step=8,
+                               ransac=RansacConfig(max_hypotheses=256, max_generation_attempts=1000))
 
 
 @contextlib.contextmanager

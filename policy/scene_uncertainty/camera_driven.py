@@ -1,17 +1,22 @@
 """Camera-driven scene uncertainty U_cd on the pose lattice, and how it agrees with U_wd.
 
-U_cd (paper Sec. 3.2): every node of a square lattice of traversable
-positions (``lattice_spacing_m``) is rendered at N_cd uniformly spaced
-headings with the fast renderer at the dense basis stream's intrinsics and
-localised with the adapted relocaliser (``FAST_QUERY``);
-U_cd = 1 - the fraction of frames whose hypothesis 0 is within lambda_cd.
-Every hypothesis, its error and the camera uncertainty of hypothesis 0
-(``policy.camera_uncertainty.icp``) are kept in the lattice, with the stop-rule
-evidence of the stop candidates (``lattice_stop_rules`` replays every rule from
-it), so the environment can replay any lattice pose without rendering or
-localising. A traversable cell of the map takes the U_cd of its nearest node:
-that is exactly what the environment's cached mode, which snaps poses to the
-nearest node, sees.
+U_cd (paper Sec. 3.2): at every node of a square lattice of traversable
+positions (``lattice_spacing_m``) and N_cd uniformly spaced headings, a frame
+is rendered from the scene model D_scene (``model/mesh.ply``, fused from the
+basis stream: what any scan, real or synthetic, provides) at the dense basis
+stream's intrinsics and localised with the adapted relocaliser
+(``FAST_QUERY``); U_cd = 1 - the fraction of a node's frames whose hypothesis
+0 is within lambda_cd. U_cd is thus the scene's *predicted* localisability.
+
+The same poses are also rendered from the world (the scene's fast renderer:
+what the camera sees there) and localised: every hypothesis, its error and
+the camera uncertainty of hypothesis 0 (``policy.camera_uncertainty.icp``)
+are kept in the lattice, with the stop-rule evidence of the stop candidates
+(``lattice_stop_rules`` replays every rule from it), so the environment can
+replay any lattice pose without rendering or localising. A traversable cell
+of the map takes the U_cd of its nearest node, the node the environment's
+cached mode snaps a pose to. The U_cd of the world frames is kept for
+comparison (``compare_camera_driven``).
 
 U_wd is computed first, so that every lattice frame can also record the mean
 U_wd of the points it sees; how that relates to the frame's success and the
@@ -42,6 +47,8 @@ from policy.scene_uncertainty.workers import SceneWorker, WorkerPool, current_wo
 log = logging.getLogger("aclkit.policy.uncertainty")
 
 SEEN_PIXEL_STEP = 8  # lattice frames: every 8th pixel is back-projected to find the U_wd points it sees
+MODEL_STREAM = 1  # appended to a world frame's seed: the random stream of the scene-model frame's query
+WORKER_PARTS = ("render", "localise", "icp", "seen_points", "model_render", "model_localise")
 
 
 # ------------------------------------------------------------------ lattice and map
@@ -87,7 +94,7 @@ def fill_camera_driven(tmap: TraversableMap, positions: np.ndarray, node_values:
 def lattice_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, intr: Intrinsics,
                      world_key: str) -> dict[str, Any]:
     from policy.camera_uncertainty.icp import DEFAULT_ICP
-    from policy.camera_uncertainty.stop_rules import REFINE_ICP, STOP_EVIDENCE_BELOW
+    from policy.camera_uncertainty.stop_rules import REFINE_ICP, STOP_EVIDENCE_BELOW, STOP_EVIDENCE_MIN_OVERLAP
     from policy.relocaliser.relocaliser import FAST_QUERY
 
     return {"lattice_spacing_m": params.lattice_spacing_m, "n_cd": params.n_cd, "seed": [seed, params.seed_stream],
@@ -95,8 +102,8 @@ def lattice_settings(layout: SceneLayout, params: UncertaintyParams, seed: int, 
             "icp": jsonable(dataclasses.asdict(DEFAULT_ICP)), "world_driven": world_key,
             # the stop-rule evidence (lattice version 2): a lattice without it is rebuilt
             "lattice_version": uf.LATTICE_VERSION, "refine_icp": jsonable(dataclasses.asdict(REFINE_ICP)),
-            "stop_evidence_below": STOP_EVIDENCE_BELOW,
-            "seen_pixel_step": SEEN_PIXEL_STEP,
+            "stop_evidence_below": STOP_EVIDENCE_BELOW, "stop_evidence_min_overlap": STOP_EVIDENCE_MIN_OVERLAP,
+            "seen_pixel_step": SEEN_PIXEL_STEP, "u_cd_frames": "scene model (model/mesh.ply)",
             "inputs": fingerprint({"relocaliser": layout.relocaliser, "mesh": layout.mesh.parent,
                                     "model_mesh": layout.scene_model / "mesh.ply",
                                     "map": layout.traversable_map.with_suffix(".png")})}
@@ -118,7 +125,9 @@ def _cd_task(task: dict) -> dict:
     stop = _empty_stop_evidence(n, k)
     seen_sum = np.zeros((n, k), np.float64)
     seen_cnt = np.zeros((n, k), np.int64)
-    times = np.zeros(4)  # render, localise, icp, seen
+    model_deg = np.full((n, k), np.inf, np.float32)
+    model_cm = np.full((n, k), np.inf, np.float32)
+    times = np.zeros(len(WORKER_PARTS))
     icp_errors = 0
     tree, wd_u = wk.wd_points()
     radius = task["lambda_wd_m"]
@@ -160,8 +169,17 @@ def _cd_task(task: dict) -> dict:
                 hit = np.unique(idx[np.isfinite(dist)])
                 seen_sum[i, j] = wd_u[hit].sum()
                 seen_cnt[i, j] = len(hit)
-            times += [t1 - t0, t2 - t1, t3 - t2, time.perf_counter() - t3]
+            t4 = time.perf_counter()
+            # U_cd's frame: the same pose rendered from the scene model, localised on its own random stream.
+            model = wk.model_renderer.render(pose)
+            t5 = time.perf_counter()
+            found = wk.reloc.localise(model.color, model.depth, wk.intr,
+                                      np.random.default_rng([*task["seed"], int(node), j, MODEL_STREAM]))
+            if found:
+                model_deg[i, j], model_cm[i, j] = pose_error(found[0].world_from_cam, pose)
+            times += [t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5]
     out = dict(hypotheses=hyps, n_hypotheses=n_hyp, error_deg=err_deg, error_cm=err_cm, cu_deg=cu_deg, cu_cm=cu_cm,
+               model_error_deg=model_deg, model_error_cm=model_cm,
                **{f"stop_{name}": a for name, a in stop.items()}, seen_sum=seen_sum, seen_cnt=seen_cnt, times=times,
                items=np.asarray(task["nodes"], np.int64),
                icp_errors=np.array(icp_errors, np.int64))
@@ -180,8 +198,9 @@ def _empty_stop_evidence(n: int, k: int) -> dict[str, np.ndarray]:
 def _stop_evidence(wk: SceneWorker, frame, found: list, i: int, j: int, cu_deg: np.ndarray, cu_cm: np.ndarray,
                    stop: dict[str, np.ndarray]) -> None:
     """U_cu of hypothesis 0 into cu_deg / cu_cm [i, j], its overlaps, and for a stop candidate (U_cu below
-    STOP_EVIDENCE_BELOW) the refined U_cu and the other hypotheses' checks, into ``stop``."""
-    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW
+    STOP_EVIDENCE_BELOW, reference overlap at least STOP_EVIDENCE_MIN_OVERLAP) the refined U_cu and the
+    other hypotheses' checks, into ``stop``."""
+    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW, STOP_EVIDENCE_MIN_OVERLAP
 
     checker = wk.stop_checker
     estimate = found[0].world_from_cam
@@ -192,7 +211,8 @@ def _stop_evidence(wk: SceneWorker, frame, found: list, i: int, j: int, cu_deg: 
     stop["reference_overlap"][i, j] = reg.reference_overlap
     stop["source_overlap"][i, j] = reg.source_overlap
     # decided on the stored (float32) values, as check_lattice decides where evidence must be
-    if not (cu_deg[i, j] < STOP_EVIDENCE_BELOW and cu_cm[i, j] < STOP_EVIDENCE_BELOW):
+    if not (cu_deg[i, j] < STOP_EVIDENCE_BELOW and cu_cm[i, j] < STOP_EVIDENCE_BELOW
+            and stop["reference_overlap"][i, j] >= STOP_EVIDENCE_MIN_OVERLAP):
         return
     refined, rivals = checker.extra(frame.color, frame.depth, estimate, reg, [h.world_from_cam for h in found[1:]])
     stop["refined_deg"][i, j] = _clip_cu(refined.rotation_deg)
@@ -250,10 +270,11 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
             "n_hypotheses": np.zeros((n, k), np.int8), "error_deg": np.full((n, k), np.inf, np.float32),
             "error_cm": np.full((n, k), np.inf, np.float32), "cu_deg": np.full((n, k), uf.CU_NONE, np.float32),
             "cu_cm": np.full((n, k), uf.CU_NONE, np.float32), "seen_sum": np.zeros((n, k)),
-            "seen_cnt": np.zeros((n, k), np.int64),
+            "seen_cnt": np.zeros((n, k), np.int64), "model_error_deg": np.full((n, k), np.inf, np.float32),
+            "model_error_cm": np.full((n, k), np.inf, np.float32),
             **{f"stop_{name}": a for name, a in _empty_stop_evidence(n, k).items()}}
     filled = np.zeros(n, bool)
-    times = np.zeros(4)
+    times = np.zeros(len(WORKER_PARTS))
     icp_errors = 0
     for cache in cached + [Path(r["cache"]) for r in done]:
         arrays = read_cache(cache)
@@ -271,18 +292,19 @@ def compute_lattice(layout: SceneLayout, params: UncertaintyParams, seed: int, i
     if not filled.all():
         raise RuntimeError(f"{folder}: {int((~filled).sum())} lattice nodes have no result")
     seen_mean = np.where(full["seen_cnt"] > 0, full["seen_sum"] / np.maximum(full["seen_cnt"], 1), np.nan)
-    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW
+    from policy.camera_uncertainty.stop_rules import STOP_EVIDENCE_BELOW, STOP_EVIDENCE_MIN_OVERLAP
 
     stop = uf.LatticeStopEvidence(STOP_EVIDENCE_BELOW,
-                                  *(full[f"stop_{name}"] for name in uf.LatticeStopEvidence.ARRAYS))
+                                  *(full[f"stop_{name}"] for name in uf.LatticeStopEvidence.ARRAYS),
+                                  measured_min_overlap=STOP_EVIDENCE_MIN_OVERLAP)
     lat = uf.PoseLattice(positions, headings, float(params.lattice_spacing_m), full["hypotheses"],
                          full["n_hypotheses"], full["error_deg"], full["error_cm"], full["cu_deg"], full["cu_cm"],
-                         seen_mean.astype(np.float32), stop)
+                         seen_mean.astype(np.float32), stop, full["model_error_deg"], full["model_error_cm"])
     frames = n * k
     meta = {"key": key, "settings": settings, "seconds": time.perf_counter() - t0, "frames": frames,
             "icp_errors": icp_errors,
             "worker_ms_per_frame": {name: 1000.0 * float(t) / frames
-                                    for name, t in zip(("render", "localise", "icp", "seen_points"), times)}}
+                                    for name, t in zip(WORKER_PARTS, times)}}
     uf.write_lattice(layout.root, lat, meta)
     clear_caches(folder, "cd")
     return lat, meta, False
@@ -345,4 +367,33 @@ def agreement(lat: uf.PoseLattice, u_node: np.ndarray, cm: float = 5.0, deg: flo
         out["u_wd_seen_by_failed_frames"] = float(failed.mean())
         out["u_wd_seen_by_localised_frames"] = float(succeeded.mean())
     out["node_u_wd_seen"] = seen
+    return out
+
+
+def compare_camera_driven(lat: uf.PoseLattice, cm: float = 5.0, deg: float = 5.0,
+                          easy_below: float = 0.5) -> dict[str, Any] | None:
+    """How U_cd from the scene model (the paper's, what the map holds) differs from U_cd of the world frames
+    (what the camera sees at the same poses); None for a lattice without scene-model frames.
+
+    Nodes: means, mean absolute difference, Pearson r, and how often the two agree on "easy" (U_cd <=
+    ``easy_below``, the threshold of the test starts and of Scene-descent's goal). Frames: the localised
+    share of each, and how often a frame localised from the model is localised from the world too.
+    """
+    from scipy.stats import pearsonr
+
+    if not lat.has_model_frames:
+        return None
+    model_ok, world_ok = lat.success(cm, deg, "model"), lat.success(cm, deg, "world")
+    u_model, u_world = 1.0 - model_ok.mean(axis=1), 1.0 - world_ok.mean(axis=1)
+    out: dict[str, Any] = {
+        "nodes": int(lat.n_nodes), "u_cd_model_mean": float(u_model.mean()), "u_cd_world_mean": float(u_world.mean()),
+        "mean_abs_difference": float(np.abs(u_model - u_world).mean()),
+        "pearson_r": (float(pearsonr(u_model, u_world)[0])
+                      if lat.n_nodes >= 3 and np.ptp(u_model) > 0 and np.ptp(u_world) > 0 else None),
+        "easy_agreement": float(((u_model <= easy_below) == (u_world <= easy_below)).mean()),
+        "easy_fraction_model": float((u_model <= easy_below).mean()),
+        "easy_fraction_world": float((u_world <= easy_below).mean()),
+        "frames_localised_model": float(model_ok.mean()), "frames_localised_world": float(world_ok.mean()),
+        "frame_agreement": float((model_ok == world_ok).mean()),
+        "world_localised_given_model": float(world_ok[model_ok].mean()) if model_ok.any() else None}
     return out

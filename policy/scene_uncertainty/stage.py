@@ -5,7 +5,8 @@ Outputs (format: ``aclkit.uncertainty_format``, ``datasets/FORMAT.md``)::
     uncertainty/world_driven.npy, .json    U_wd points (x, y, z, U_wd) and how they were made
     uncertainty/world_driven.png           top view of U_wd
     uncertainty/lattice.npz                relocaliser + camera-uncertainty results on the pose lattice
-    uncertainty/camera_driven.npy, .png    U_cd on the traversable map's grid (-1 off the map), colour bar
+    uncertainty/camera_driven.npy, .png    U_cd (from the scene-model frames) on the traversable map's grid
+                                           (-1 off the map), colour bar
     uncertainty/agreement.png              U_cd and U_wd side by side (the paper's Figure 3) and their agreement
     uncertainty/info.json                  settings, statistics, timings
     test_starts.txt                        the start poses (``policy.scene_uncertainty.test_starts``)
@@ -40,11 +41,13 @@ from aclkit.conventions import Intrinsics
 from aclkit.fileio import FormatError
 from aclkit.recipe import UncertaintyParams
 from aclkit.scene_format import SceneLayout, read_intrinsics, read_traversable_map
-from policy.scene_uncertainty.camera_driven import agreement, compute_lattice, fill_camera_driven, lattice_stop_rules
+from policy.scene_uncertainty.camera_driven import (agreement, compare_camera_driven, compute_lattice,
+                                                    fill_camera_driven, lattice_stop_rules)
 from policy.scene_uncertainty.pictures import write_pictures
 from policy.scene_uncertainty.reuse import (PART_STARTS, PART_WD_POINTS, PART_WD_POSES, clear_caches, fingerprint,
                                             read_cache, settings_key)
 from policy.scene_uncertainty.workers import WorkerPool, available_cores, current_worker
+from policy.scene.model import MESH_NAME as MODEL_MESH
 
 log = logging.getLogger("aclkit.policy.uncertainty")
 
@@ -178,7 +181,7 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
         pool.close()
     t = time.perf_counter()
     tmap = read_traversable_map(layout.traversable_map)
-    u_node = lat.camera_driven(params.lambda_cd_cm, params.lambda_cd_deg)
+    u_node = lat.camera_driven(params.lambda_cd_cm, params.lambda_cd_deg, frames="model")
     u_map = fill_camera_driven(tmap, lat.positions, u_node)
     uf.write_camera_driven(layout.root, u_map)
     timings["camera_driven_map_s"] = time.perf_counter() - t
@@ -219,7 +222,10 @@ def build_uncertainty(scene_dir: Path | str, params: UncertaintyParams | None = 
                     "icp_recall": float(confident[success].mean()) if success.any() else None,
                     # Every stop rule replayed from the stored evidence, as the cached environment does.
                     "stop_rules": lattice_stop_rules(lat, success)},
-        "camera_driven": {"u_cd_node_mean": float(u_node.mean()), "u_cd_cell_mean": float(u_map[free].mean()),
+        "camera_driven": {"rendered_from": f"{layout.scene_model.name}/{MODEL_MESH}",
+                          "world_vs_model": compare_camera_driven(lat, params.lambda_cd_cm, params.lambda_cd_deg,
+                                                                  params.test_start_max_uncertainty),
+                          "u_cd_node_mean": float(u_node.mean()), "u_cd_cell_mean": float(u_map[free].mean()),
                           "easy_area_fraction": float((u_map[free] <= params.test_start_max_uncertainty).mean()),
                           "histogram": np.histogram(u_map[free], bins=np.linspace(0, 1, 6))[0].tolist()},
         "world_driven": {k: v for k, v in wd_info.items() if k not in ("settings", "key")},

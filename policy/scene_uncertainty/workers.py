@@ -26,8 +26,8 @@ from aclkit.scene_format import SceneLayout
 
 
 class SceneWorker:
-    """What one process needs: the fast renderer, the relocaliser, and lazily the leaf examples,
-    the camera-uncertainty estimator and the U_wd points."""
+    """What one process needs: the fast renderer, the relocaliser, and lazily the leaf examples, the
+    scene model's renderer, the camera-uncertainty estimator and the U_wd points."""
 
     def __init__(self, scene_dir: Path | str, intr: Intrinsics, threads: int = 1, own_process: bool = False):
         """``threads``: numba threads of the relocaliser's kernels. Few threads per process: a query runs
@@ -53,6 +53,7 @@ class SceneWorker:
                                     num_threads=threads)
         self.reloc = loaded.with_query_settings(query)
         self._examples = None
+        self._model_renderer = None
         self._icp = None
         self._stop_checker = None
         self._wd: tuple[Any, np.ndarray] | None = None
@@ -64,6 +65,16 @@ class SceneWorker:
         if self._examples is None:
             self._examples = LeafExamples.from_relocaliser(self.reloc)
         return self._examples
+
+    @property
+    def model_renderer(self):
+        """The scene model D_scene (``model/mesh.ply``) rendered at the stream's intrinsics: U_cd's frames."""
+        if self._model_renderer is None:
+            from policy.camera_uncertainty.estimator import model_renderer
+            from policy.scene.model import MESH_NAME
+
+            self._model_renderer = model_renderer(SceneLayout(self.scene_dir).scene_model / MESH_NAME, self.intr)
+        return self._model_renderer
 
     @property
     def icp(self):
