@@ -37,6 +37,13 @@ N_KEYFRAME_POSES = 40
 CANDIDATES = ["data/acl-synthetic/scenes/acl-synthetic-test-*", "data/acl-synthetic/scenes/acl-synthetic-train-*"]
 
 
+def scene_id(root: Path) -> str:
+    """The scene's id from its scene.yaml (a copied folder's name need not be it)."""
+    from aclkit import fileio
+
+    return str(fileio.read_yaml(root / "scene.yaml").get("scene_id", root.name))
+
+
 def pick_scene() -> Path:
     if os.environ.get("ACL_BENCH_SCENE"):
         return Path(os.environ["ACL_BENCH_SCENE"])
@@ -161,7 +168,7 @@ def run() -> dict:
         metrics[f"live_{k}_ms_median"] = {"value": ms(np.median(v)), "unit": "ms"}
     intr = live._data[0].intr
     return {"name": "env_step", "metrics": metrics,
-            "settings": {"scene": scene.name, "frame": f"{intr.width}x{intr.height}", "live_steps": N_LIVE_STEPS,
+            "settings": {"scene": scene_id(scene), "scene_folder": scene.name, "frame": f"{intr.width}x{intr.height}", "live_steps": N_LIVE_STEPS,
                          "cached_steps": N_CACHED_STEPS, "keyframe_poses": N_KEYFRAME_POSES,
                          "stop_rule": live.config.stop_rule, "map_size": live.config.observation.map_size,
                          "n_points": live.config.observation.n_points, "paper_size": "256 x 256 map, 16384 points",
