@@ -49,6 +49,14 @@ class SceneParams:
     doorway_height_m: float = 2.1
     extra_door_probability: float = 0.3  # a door beyond the spanning tree between two adjacent rooms
     small_exit_probability: float = 0.0  # a room whose only exit is a minimum-width door
+    # Layouts beyond rectangles (pipeline.floorplan): a room made of two cells joined through their shared
+    # wall line is L-shaped; an open-plan living/kitchen room keeps a wall stub between its two parts; a
+    # corridor (flats of 3+ rooms and 35+ m^2) is a strip every room beside it opens onto.
+    l_shaped_room_probability: float = 0.3  # per room: it is made of two cells whose union is an L
+    open_plan_probability: float = 0.3  # per scene: one room is an open-plan living/kitchen area
+    corridor_probability: float = 0.5  # per scene with 3+ rooms: the rooms open off a corridor
+    corridor_width_min_m: float = 1.1  # clear width of a corridor (the agent needs 2 x its radius)
+    corridor_width_max_m: float = 1.5
     window_probability: float = 0.5  # per exterior wall of a room: a window (a daylight area light)
     textureless_wall_fraction: float = 0.7  # fraction of wall area in plain paint
     repetition: float = 0.5  # 0..1: how often furniture comes in identical rows/grids

@@ -176,6 +176,37 @@ def stream_name(translation_m: float, rotation_deg: float, sparse: bool = False)
 # ---------------------------------------------------------------------- metadata
 
 
+ROOM_SHAPES = ("rectangle", "L", "corridor")
+
+
+@dataclass
+class RoomFootprint:
+    """One room's floor in ``scene.yaml``: the rectangles [x0, y0, x1, y1] (metres, world frame) whose union
+    is its floor, its counter-clockwise outline [[x, y], ...], its function ("bedroom", "living-kitchen",
+    "corridor", ...) and a name; ``shape`` one of ROOM_SHAPES."""
+
+    room: int
+    name: str
+    function: str
+    shape: str
+    area_m2: float
+    rectangles: list[list[float]]
+    polygon: list[list[float]]
+
+    def validate(self, where: Path | str) -> "RoomFootprint":
+        what = f"field 'room_footprints' room {self.room}"
+        if self.shape not in ROOM_SHAPES:
+            raise FormatError(where, f"{what}: shape {self.shape!r} is not one of {list(ROOM_SHAPES)}")
+        if not self.rectangles:
+            raise FormatError(where, f"{what}: no rectangles")
+        for r in self.rectangles:
+            if len(r) != 4 or not all(math.isfinite(float(v)) for v in r) or not (r[0] < r[2] and r[1] < r[3]):
+                raise FormatError(where, f"{what}: rectangle {r} is not [x0, y0, x1, y1] with x0 < x1, y0 < y1")
+        if len(self.polygon) < 4 or any(len(p) != 2 or not all(math.isfinite(float(v)) for v in p) for p in self.polygon):
+            raise FormatError(where, f"{what}: polygon needs at least 4 finite [x, y] corners")
+        return self
+
+
 @dataclass
 class SceneMetadata:
     """What ``scene.yaml`` holds. Areas in square metres, bounds in metres."""
@@ -192,6 +223,7 @@ class SceneMetadata:
     object_counts: dict[str, int] = field(default_factory=dict)
     statistics: dict[str, Any] = field(default_factory=dict)  # stage-specific numbers
     format_version: int = FORMAT_VERSION
+    room_footprints: list[RoomFootprint] = field(default_factory=list)  # procedural scenes; [] for imported meshes
 
     def validate(self, where: Path | str) -> "SceneMetadata":
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", self.scene_id):
@@ -206,6 +238,13 @@ class SceneMetadata:
             v = getattr(self, name)
             if len(v) != 3 or not all(math.isfinite(float(x)) for x in v):
                 raise FormatError(where, f"field '{name}': expected 3 finite numbers, got {v}")
+        for fp in self.room_footprints:
+            fp.validate(where)
+        if self.room_footprints and [fp.room for fp in self.room_footprints] != list(range(len(self.room_footprints))):
+            raise FormatError(where, "field 'room_footprints': rooms must be numbered 0, 1, ... in order")
+        if self.room_footprints and self.rooms and len(self.room_footprints) != self.rooms:
+            raise FormatError(where, f"field 'room_footprints': {len(self.room_footprints)} footprints for "
+                                     f"{self.rooms} rooms")
         return self
 
 
@@ -227,7 +266,10 @@ def read_metadata(layout: SceneLayout) -> SceneMetadata:
         if required not in data:
             raise FormatError(path, f"missing field '{required}'")
     try:
-        meta = SceneMetadata(**data)
+        footprints = data.pop("room_footprints", None) or []
+        if not isinstance(footprints, list) or not all(isinstance(fp, dict) for fp in footprints):
+            raise FormatError(path, "field 'room_footprints': expected a list of mappings")
+        meta = SceneMetadata(**data, room_footprints=[RoomFootprint(**fp) for fp in footprints])
     except TypeError as e:
         raise FormatError(path, str(e)) from e
     return meta.validate(path)

@@ -86,8 +86,8 @@ def stages_reading(stages: Sequence[str]) -> set[str]:
 # every later stage it has) on the next `make dataset`, in place. Scenes whose
 # manifest predates this record count as version 1.
 STAGE_VERSIONS: dict[str, int] = {
-    "scene": 2,  # 2: furniture from curved and bevelled parts, at natural angles (off_axis_area_fraction)
-    "scan": 2,  # 2: every room entered; incompleteness inside rooms; per-room records
+    "scene": 3,  # 2: curved, bevelled furniture at natural angles; 3: L/open-plan rooms, corridors, room_footprints
+    "scan": 3,  # 2: every room entered, per-room records; 3: rooms read from scene.yaml's room_footprints
     "render": 1,
     "shade": 1,
     "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged

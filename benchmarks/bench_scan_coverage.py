@@ -8,7 +8,7 @@ scene's ``basis/scan.json``:
 - the far area: the share of the traversable area farther than 2 m (geodesic, along the traversable map)
   from every keyframe position, recomputed here from the map and the keyframe poses; its largest
   connected region;
-- rooms without a keyframe (rooms of the scene plan, as ``scan.json`` records them), scan-stage failures
+- rooms without a keyframe (rooms of scene.yaml, as ``scan.json`` records them), scan-stage failures
   and scenes whose rooms could not be taken from the plan;
 - coverage of the observable surface, overall and of the worst room; the scan stage's time per scene.
 
@@ -133,8 +133,8 @@ def run() -> dict:
         put("far_largest_region_m2_max", float(max(r["far_largest_m2"] for r in ok)), "m^2")
         put("rooms_without_keyframes", int(sum(r["rooms_without_keyframes"] for r in ok)), "rooms")
         put("rooms", int(sum(len(r["rooms"]) for r in ok)), "rooms")
-        put("scenes_rooms_from_map", int(sum(r["rooms_from"] != "scene plan" for r in ok)),
-            "scenes (rooms not taken from the scene plan)")
+        put("scenes_rooms_from_map", int(sum(r["rooms_from"] != "scene.yaml" for r in ok)),
+            "scenes (rooms not taken from scene.yaml)")
         put("coverage_mean", float(np.mean([r["coverage"] for r in ok])), "share of the observable surface")
         put("room_coverage_min", float(min(r["room_coverage_min"] for r in ok if r["room_coverage_min"] is not None)),
             "share of a room's observable surface")

@@ -1,9 +1,10 @@
 """Plan a scene's basis scan: rooms, trajectory, keyframes, measured coverage (no bpy).
 
 Reads the scene's traversable map and mesh and splits the free space into
-rooms: the scene plan's rooms for a procedural scene (rebuilt from the seed in
-``scene.yaml`` and checked against its room areas), otherwise regions of the
-traversable map separated by doorway-like narrows (a bring-your-own mesh).
+rooms: the rooms ``scene.yaml`` records for a procedural scene
+(``room_footprints``: rectangles, L shapes, open-plan rooms, corridors),
+otherwise regions of the traversable map separated by doorway-like narrows (a
+bring-your-own mesh).
 The operator's walk (``pipeline.scan_trajectory``) enters and scans every
 room; incompleteness is simulated inside rooms (viewpoints skipped, surfaces
 not looked at), never by cutting the tour. Then the plan is checked, and
@@ -48,9 +49,8 @@ SURFACE_STREAM, WALK_STREAM = 0, 1  # sub-streams: surface samples, the walk (ea
 DENSIFY_ATTEMPTS = 3  # tours planned with ever closer viewpoints when the far-area bound is out of reach
 DENSIFY_FACTOR = 0.7
 COVERAGE_RESCANS = 8  # at most this many replans (each re-measures coverage) for rooms below the coverage goal
-ROOM_AREA_TOLERANCE_M2 = 1e-3
 ROOM_TINTS = [(0.75, 0.85, 0.95), (0.8, 0.92, 0.78), (0.97, 0.92, 0.7), (0.87, 0.8, 0.93), (0.75, 0.92, 0.92),
-              (0.96, 0.85, 0.75), (0.9, 0.9, 0.9)]  # light, none red: the far area is drawn red  # rebuilt plan rooms must match scene.yaml's room areas this closely
+              (0.96, 0.85, 0.75), (0.9, 0.9, 0.9)]  # light, none red: the far area is drawn red
 
 
 class ScanFailed(ValueError):
@@ -63,58 +63,32 @@ class Rooms:
 
     labels: np.ndarray  # (H, W) int, -1 off the free space
     names: list[str]
-    source: str  # "scene plan" or "traversable map"
-    note: str = ""  # why the scene plan was not used, when it was not
+    source: str  # "scene.yaml" or "traversable map"
+    note: str = ""  # why scene.yaml's rooms were not used, when they were not
 
 
-def scene_rooms(layout: SceneLayout, recipe: Recipe, tmap: TraversableMap) -> Rooms:
-    """The scene plan's rooms when ``scene.yaml`` lets them be rebuilt exactly, else traversable regions."""
-    params = recipe.scan
+def scene_rooms(layout: SceneLayout, tmap: TraversableMap, params: ScanParams) -> Rooms:
+    """The rooms ``scene.yaml`` records (``room_footprints``: any union of rectangles), else traversable
+    regions split at narrows (a bring-your-own mesh, or a scene whose scene.yaml records no rooms)."""
     try:
-        rects, names = _plan_rooms(layout, recipe)
-        return Rooms(region_labels_from_rooms(tmap, rects), names, "scene plan")
-    except (ValueError, KeyError, TypeError, OSError, RuntimeError) as e:
+        rooms, names = read_rooms(layout)
+        return Rooms(region_labels_from_rooms(tmap, rooms), names, "scene.yaml")
+    except (ValueError, OSError) as e:
         labels = region_labels_from_map(tmap, params.region_core_clearance_m, params.min_region_m2)
         n = int(labels.max()) + 1
         return Rooms(labels, [f"region {i}" for i in range(n)], "traversable map", str(e))
 
 
-def _plan_rooms(layout: SceneLayout, recipe: Recipe) -> tuple[list[tuple[float, float, float, float]], list[str]]:
-    """Room rectangles (x0, y0, x1, y1) and names of a procedural scene: ``scene.yaml``'s
-    ``statistics.room_bounds_m`` where recorded, else its floor plan rebuilt from the seed (the first draws
-    of ``pipeline.scene_plan.plan_scene``; pure Python, well under a second) and checked against the
-    recorded room areas. ValueError when neither is possible."""
+def read_rooms(layout: SceneLayout) -> tuple[list[list[tuple[float, float, float, float]]], list[str]]:
+    """Each room's rectangles (x0, y0, x1, y1) and its name, from ``scene.yaml``'s ``room_footprints``;
+    ValueError (a FormatError is one) when there is no scene.yaml or it records no rooms."""
     if not layout.metadata.is_file():
         raise ValueError("no scene.yaml")
     meta = read_metadata(layout)
-    stats = meta.statistics
-    programs = list(stats.get("room_programs", []))
-    if "room_bounds_m" in stats:
-        rects = [tuple(float(v) for v in b) for b in stats["room_bounds_m"]]
-    else:
-        from pipeline.build_scene import area_target
-        from pipeline.floorplan import plan_floor
-        from pipeline.scene_folder import GENERATOR
-
-        if meta.generator != GENERATOR or "requested_seed" not in stats or "room_areas_m2" not in stats:
-            raise ValueError(f"scene.yaml records no rooms and the scene is not one of {GENERATOR}")
-        if meta.recipe != recipe.name:
-            raise ValueError(f"scene of recipe {meta.recipe!r}, scanned with {recipe.name!r}")
-        params = recipe.scene
-        area, _ = area_target(recipe, meta.scene_id, meta.split, int(stats["requested_seed"]))
-        rng = np.random.Generator(np.random.PCG64(meta.seed))
-        max_rooms = max(1, min(params.rooms_max, int(area // params.min_room_area_m2)))  # as plan_scene draws
-        n_rooms = int(rng.integers(min(params.rooms_min, max_rooms), max_rooms + 1))
-        rooms = plan_floor(params, area, n_rooms, rng).rooms
-        want = [float(a) for a in stats["room_areas_m2"]]
-        if len(rooms) != len(want) or any(abs(r.area - a) > ROOM_AREA_TOLERANCE_M2 for r, a in zip(rooms, want)):
-            raise ValueError("the floor plan rebuilt from the seed does not match scene.yaml's room areas")
-        rects = [(r.x0, r.y0, r.x1, r.y1) for r in rooms]
-    if meta.rooms and len(rects) != meta.rooms:
-        raise ValueError(f"{len(rects)} room rectangles for {meta.rooms} rooms")
-    programs = programs if len(programs) == len(rects) else [""] * len(rects)
-    names = [f"room {i}" + (f" ({p})" if p else "") for i, p in enumerate(programs)]
-    return rects, names
+    if not meta.room_footprints:
+        raise ValueError("scene.yaml records no room footprints")
+    rooms = [[tuple(float(v) for v in r) for r in fp.rectangles] for fp in meta.room_footprints]
+    return rooms, [fp.name for fp in meta.room_footprints]
 
 
 def _room_of(tmap: TraversableMap, labels: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -210,7 +184,7 @@ def plan_basis_scan(scene_dir: Path | str, recipe: Recipe, seed: int, overwrite:
 
     params: ScanParams = recipe.scan
     tmap = read_traversable_map(layout.traversable_map)
-    rooms = scene_rooms(layout, recipe, tmap)
+    rooms = scene_rooms(layout, tmap, params)
     n_rooms = len(rooms.names)
     scan_seed = derive_seed(seed, SCAN_SEED_STREAM)
     planner = WalkPlanner(tmap, rooms, scan_seed)

@@ -9,7 +9,8 @@ Runs in its own process (``orchestrate.build`` starts one per scene). Steps:
    and doorway reachable); a rejected attempt moves on to the next derived
    seed ``derive_seed(seed, attempt)`` and is recorded;
 3. writes mesh/scene.ply, mesh/scene.xml, maps/traversable.{yaml,png},
-   preview.png, scene.blend (bpy), scene.yaml and finally manifest.json.
+   preview.png, scene.blend (bpy), scene.yaml (with every room's footprint,
+   which the scan stage reads) and finally manifest.json.
 
 Success is the manifest; the exit code is 0 on success, 1 when every attempt
 was rejected, 2 on bad input.
@@ -34,7 +35,8 @@ from aclkit.scene_format import SceneLayout, SceneMetadata, write_manifest, writ
 from pipeline.checks import map_problems, plan_problems
 from pipeline.meshing import SceneMesh, build_mesh
 from pipeline.scene_folder import GENERATOR, emitters_from_lights, map_statistics, plain, write_mesh_map_preview
-from pipeline.scene_plan import ScenePlan, object_counts, plan_scene, plan_statistics, stratified_quantile, target_area
+from pipeline.scene_plan import (ScenePlan, object_counts, plan_scene, plan_statistics, room_footprints,
+                                 stratified_quantile, target_area)
 from pipeline.shapes import off_axis_area_fraction
 from pipeline.traversable import MapResult, compute_map
 
@@ -139,7 +141,8 @@ def build(recipe: Recipe, scene_id: str, split: str, seed: int, out: Path, with_
     meta = SceneMetadata(scene_id=scene_id, seed=built.seed_used, recipe=recipe.name, generator=GENERATOR, split=split,
                          area_m2=round(plan.floor.floor_area, 4), rooms=len(plan.floor.rooms),
                          bounds_min=[float(v) for v in vmin], bounds_max=[float(v) for v in vmax],
-                         object_counts=object_counts(plan), statistics=plain(stats))
+                         object_counts=object_counts(plan), statistics=plain(stats),
+                         room_footprints=room_footprints(plan))
     write_metadata(layout, meta)
     write_manifest(out)
     return meta

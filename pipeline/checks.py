@@ -44,10 +44,10 @@ def intersections(plan: ScenePlan) -> list[str]:
 
 
 def outside_rooms(plan: ScenePlan) -> list[str]:
-    """Objects not inside the room they were placed in (they would cut through a wall or ceiling)."""
+    """Objects not inside a cell of the room they were placed in (they would cut through a wall or ceiling)."""
     out = []
     for o in plan.objects:
-        if not plan.floor.rooms[o.room].footprint.contains(o.bounds):
+        if not plan.floor.rooms[o.room].contains(o.bounds):
             out.append(f"{o.name} leaves room {o.room}")
     return out
 
@@ -66,15 +66,22 @@ def doorway_obstructions(plan: ScenePlan, params: SceneParams) -> list[str]:
 
 
 def map_problems(plan: ScenePlan, tmap: TraversableMap, params: MapParams) -> list[str]:
-    """Reachability on the traversable map: enough free area, every room and doorway in the free component."""
+    """Reachability on the traversable map: enough free area, every cell of every room, every doorway and the
+    join of a room's two cells in the free component."""
     out = []
     free_m2 = float(tmap.free.sum()) * tmap.resolution ** 2
     if free_m2 < params.min_traversable_m2:
         out.append(f"traversable area {free_m2:.2f} m^2 < minimum {params.min_traversable_m2} m^2")
     for r in plan.floor.rooms:
-        a = free_area_in(tmap, r.x0, r.y0, r.x1, r.y1)
-        if a < params.min_room_free_m2:
-            out.append(f"room {r.index} unreachable: {a:.2f} m^2 free in the connected component")
+        for k, c in enumerate(r.cells):
+            a = free_area_in(tmap, c.x0, c.y0, c.x1, c.y1)
+            if a < params.min_room_free_m2:
+                part = f" part {k}" if len(r.cells) > 1 else ""
+                out.append(f"room {r.index}{part} unreachable: {a:.2f} m^2 free in the connected component")
+        for j in r.joins:
+            x0, y0, x1, y1 = j.rect
+            if not tmap.is_free(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]))[0]:
+                out.append(f"the two parts of room {r.index} are not joined on the map")
     for d in plan.floor.doorways:
         mid = (d.wall_lo + d.wall_hi) / 2
         xy = np.array([[mid, d.center]]) if d.axis == "x" else np.array([[d.center, mid]])

@@ -2,7 +2,8 @@
 
 The operator scans the scene one room (region) at a time and enters every one
 of them. The traversable map is split into regions: the scene's rooms when
-they are known (``region_labels_from_rooms``), otherwise places of open space
+they are known (``region_labels_from_rooms``; a room is any union of
+rectangles: an L, an open-plan room, a corridor), otherwise places of open space
 separated by doorway-like narrows (``region_labels_from_map``, the general
 case of a bring-your-own mesh). Inside each region the operator visits
 viewpoints that reach all of its free space: its most open cell (its *core*),
@@ -133,18 +134,22 @@ def snap_to_free(tmap: TraversableMap, xy: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------ regions of the traversable map
 
 
-def region_labels_from_rooms(tmap: TraversableMap, rooms: list[tuple[float, float, float, float]]) -> np.ndarray:
-    """(H, W) int: for each free cell the room (index into ``rooms``, each (x0, y0, x1, y1) metres) whose
-    rectangle holds its centre, or the nearest one (cells in a doorway's wall); -1 off the free space."""
+def region_labels_from_rooms(tmap: TraversableMap, rooms: list[list[tuple[float, float, float, float]]]) -> np.ndarray:
+    """(H, W) int: for each free cell the room (index into ``rooms``, each a list of rectangles (x0, y0, x1, y1)
+    metres whose union is its floor: one for a rectangular room, more for an L or open-plan room) whose floor
+    holds its centre, or the nearest one (cells in a doorway's wall); -1 off the free space."""
     labels = -np.ones(tmap.shape, dtype=np.int32)
     rc = np.argwhere(tmap.free)
     if not len(rooms) or not len(rc):
         return labels
     xy = tmap.cell_to_world(rc)
-    r = np.asarray(rooms, dtype=np.float64)
-    dx = np.maximum(np.maximum(r[None, :, 0] - xy[:, None, 0], xy[:, None, 0] - r[None, :, 2]), 0.0)
-    dy = np.maximum(np.maximum(r[None, :, 1] - xy[:, None, 1], xy[:, None, 1] - r[None, :, 3]), 0.0)
-    labels[rc[:, 0], rc[:, 1]] = np.argmin(np.hypot(dx, dy), axis=1)
+    dist = np.full((len(xy), len(rooms)), np.inf)
+    for k, rects in enumerate(rooms):
+        r = np.asarray(rects, dtype=np.float64).reshape(-1, 4)
+        dx = np.maximum(np.maximum(r[None, :, 0] - xy[:, None, 0], xy[:, None, 0] - r[None, :, 2]), 0.0)
+        dy = np.maximum(np.maximum(r[None, :, 1] - xy[:, None, 1], xy[:, None, 1] - r[None, :, 3]), 0.0)
+        dist[:, k] = np.hypot(dx, dy).min(axis=1)
+    labels[rc[:, 0], rc[:, 1]] = np.argmin(dist, axis=1)
     return labels
 
 

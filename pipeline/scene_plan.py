@@ -19,8 +19,10 @@ import numpy as np
 from scipy import stats
 
 from aclkit.recipe import SceneParams
-from pipeline.floorplan import (WINDOW_MATERIAL, Architecture, FloorPlan, Room, box_object_panels, build_architecture,
-                                plan_floor)
+from aclkit.scene_format import RoomFootprint
+from pipeline.architecture import Architecture, box_object_panels, build_architecture
+from pipeline.floor_layout import plan_floor
+from pipeline.floorplan import SIDES, WINDOW_MATERIAL, Cell, FloorPlan, Room, outline
 from pipeline.furnishing import PlacedObject, RoomFurnisher, request_furniture
 from pipeline.furniture import MaterialLibrary, TemplateFactory
 from pipeline.geometry import Box, Panel, box_panels
@@ -73,7 +75,7 @@ class ScenePlan:
             out[obj.name] = [p for b, m in obj.parts for p in part_surfaces(b, m)]  # boxes and curved solids
         for r in self.floor.rooms:
             fittings = [lt for lt in self.lights if lt.kind == "ceiling"
-                        and r.x0 < lt.center[0] < r.x1 and r.y0 < lt.center[1] < r.y1]
+                        and any(c.x0 < lt.center[0] < c.x1 and c.y0 < lt.center[1] < c.y1 for c in r.cells)]
             boxes = [Box((lt.center[0] - lt.u_len / 2, lt.center[1] - lt.v_len / 2, r.height - 0.02),
                          (lt.center[0] + lt.u_len / 2, lt.center[1] + lt.v_len / 2, r.height)) for lt in fittings]
             out[f"room{r.index}-lights"] = [p for b in boxes for p in box_panels(b, "light-panel")]
@@ -122,10 +124,11 @@ def stratified_quantile(index: int, count: int, split_seed: int, jitter: float) 
 
 
 def _assign_wall_materials(floor: FloorPlan, params: SceneParams, lib: MaterialLibrary,
-                           rng: np.random.Generator) -> dict[tuple[int, str], str]:
-    """Plain paint on ``textureless_wall_fraction`` of the wall area, textured finishes elsewhere."""
-    walls = [(r.index, s) for r in floor.rooms for s in ("S", "E", "N", "W")]
-    area = {w: floor.rooms[w[0]].side_length(w[1]) * floor.rooms[w[0]].height for w in walls}
+                           rng: np.random.Generator) -> dict[tuple[int, int, str], str]:
+    """Plain paint on ``textureless_wall_fraction`` of the wall area, textured finishes elsewhere; keys are
+    (room, cell, side)."""
+    walls = [(r.index, c, s) for r in floor.rooms for c in range(len(r.cells)) for s in SIDES]
+    area = {w: floor.rooms[w[0]].cells[w[1]].side_length(w[2]) * floor.rooms[w[0]].height for w in walls}
     total = sum(area.values())
     paints = [lib.new("paint", rng) for _ in range(2)]
     finishes = [lib.new(k, rng, scale_m=s) for k, s in (("tiles", None), ("wood", None), ("fabric", 0.3))]
@@ -144,10 +147,15 @@ def _assign_wall_materials(floor: FloorPlan, params: SceneParams, lib: MaterialL
 
 
 def _ceiling_lights(room: Room, objects: list[PlacedObject]) -> list[Light]:
-    """A grid of ceiling lights, each moved aside (or dropped) where a tall object reaches the ceiling."""
+    """A grid of ceiling lights in every cell of the room, each moved aside (or dropped) where a tall object
+    reaches the ceiling."""
+    return [lt for cell in room.cells for lt in _cell_lights(cell, room.height, objects)]
+
+
+def _cell_lights(room: Cell, height: float, objects: list[PlacedObject]) -> list[Light]:
     nx = max(1, int(round((room.x1 - room.x0) / LIGHT_SPACING_M)))
     ny = max(1, int(round((room.y1 - room.y0) / LIGHT_SPACING_M)))
-    tall = [o.bounds for o in objects if o.bounds.hi[2] > room.height - 0.1]
+    tall = [o.bounds for o in objects if o.bounds.hi[2] > height - 0.1]
     half = LIGHT_PANEL_M / 2 + 0.05
     lights = []
     for i in range(nx):
@@ -156,11 +164,11 @@ def _ceiling_lights(room: Room, objects: list[PlacedObject]) -> list[Light]:
             cy = room.y0 + (j + 0.5) * (room.y1 - room.y0) / ny
             for dx, dy in ((0, 0), (0.8, 0), (-0.8, 0), (0, 0.8), (0, -0.8)):
                 x, y = cx + dx, cy + dy
-                panel = Box((x - half, y - half, 0.0), (x + half, y + half, room.height))
+                panel = Box((x - half, y - half, 0.0), (x + half, y + half, height))
                 inside = room.x0 + half <= x <= room.x1 - half and room.y0 + half <= y <= room.y1 - half
                 if inside and not any(panel.overlaps_xy(b) for b in tall):
                     # u = +x, v = -y: emits along -z, down from the fitting's underside.
-                    lights.append(Light((x, y, room.height - 0.021), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0),
+                    lights.append(Light((x, y, height - 0.021), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0),
                                         LIGHT_PANEL_M, LIGHT_PANEL_M, LIGHT_POWER_W, "ceiling"))
                     break
     return lights
@@ -170,8 +178,7 @@ def _window_lights(floor: FloorPlan) -> list[Light]:
     """Each window's daylight: a rectangle 2 mm inside the room over the window panel, facing in."""
     out = []
     for wd in floor.windows:
-        room = floor.rooms[wd.room]
-        o, u, n = room.wall_frame(wd.side)
+        o, u, n = floor.rooms[wd.room].cells[wd.cell].wall_frame(wd.side)
         w, h = wd.s_hi - wd.s_lo, wd.top - wd.sill
         c = o + u * (wd.s_lo + w / 2) + n * 0.002 + np.array([0.0, 0.0, wd.sill + h / 2])
         # u x z is the inward normal (see Room.wall_frame).
@@ -202,16 +209,19 @@ def plan_scene(params: SceneParams, area_m2: float, rng: np.random.Generator, se
     requests = [request_furniture(factory, r, rng) for r in floor.rooms]
     similar: list[tuple[int, int]] = []
     if len(floor.rooms) >= 2 and rng.uniform() < params.similar_rooms_probability:
-        # The two rooms closest in size share one furniture set (same templates).
-        pairs = [(abs(a.area - b.area), a.index, b.index) for a in floor.rooms for b in floor.rooms if a.index < b.index]
-        _, a, b = min(pairs)
-        requests[b] = requests[a]
-        similar.append((a, b))
+        # The two one-function rooms (not a corridor, not the open-plan room) closest in size share one
+        # furniture set (same templates); rooms with as many cells first (the set is placed cell by cell).
+        pairs = [(len(a.cells) != len(b.cells), abs(a.area - b.area), a.index, b.index)
+                 for a in floor.rooms for b in floor.rooms if a.index < b.index and a.kind == b.kind == "room"]
+        if pairs:
+            _, _, a, b = min(pairs)
+            requests[b] = requests[a]
+            similar.append((a, b))
     placed: list[PlacedObject] = []
     furnisher = RoomFurnisher(floor, params, placed)
     for room, req in zip(floor.rooms, requests):
-        for group, hang_z in req.groups:
-            furnisher.place(room, group, rng, hang_z)
+        for group, hang_z, cell in req.groups:  # a shared set's cell may not exist in a one-cell room
+            furnisher.place(room, group, rng, hang_z, None if cell is None else min(cell, len(room.cells) - 1))
 
     lights = [lt for r in floor.rooms for lt in _ceiling_lights(r, [o for o in placed if o.room == r.index])]
     lights += _window_lights(floor)
@@ -245,6 +255,7 @@ def plan_statistics(plan: ScenePlan) -> dict[str, Any]:
         "floor_area_m2": round(plan.floor.floor_area, 4),
         "room_areas_m2": [round(r.area, 4) for r in plan.floor.rooms],
         "room_programs": list(plan.room_programs),
+        "room_shapes": [r.shape if r.kind != "corridor" else "corridor" for r in plan.floor.rooms],
         "wall_height_m": round(plan.floor.rooms[0].height, 4),
         "doorways": [{"rooms": [d.room_a, d.room_b], "width_m": round(d.width, 4), "small_exit": d.small_exit}
                      for d in plan.floor.doorways],
@@ -260,3 +271,16 @@ def plan_statistics(plan: ScenePlan) -> dict[str, Any]:
 def object_counts(plan: ScenePlan) -> dict[str, int]:
     """Placed objects by kind (furniture only; architecture is not counted)."""
     return dict(sorted(Counter(o.kind for o in plan.objects).items()))
+
+
+def room_footprints(plan: ScenePlan) -> list[RoomFootprint]:
+    """Each room's floor for ``scene.yaml``: its rectangles (cells and joins, whose union is the floor), its
+    outline and its function (the scan stage reads the rooms from here)."""
+    out = []
+    for r, program in zip(plan.floor.rooms, plan.room_programs):
+        rects = [[round(float(v), 6) for v in rect] for rect in r.rects]
+        poly = [[round(float(x), 6), round(float(y), 6)] for x, y in outline(r.rects)]
+        out.append(RoomFootprint(room=r.index, name=f"room {r.index} ({program})", function=program,
+                                 shape=r.shape if r.kind != "corridor" else "corridor",
+                                 area_m2=round(r.area, 4), rectangles=rects, polygon=poly))
+    return out

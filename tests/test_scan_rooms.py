@@ -1,7 +1,8 @@
-"""The scan planner enters every room: multi-room floor plans (with small exits), the far-area bound, failures.
+"""The scan planner enters every room: multi-room floor plans (with small exits, L-shaped and open-plan rooms,
+corridors), the far-area bound, rooms read from scene.yaml, failures.
 
-Maps are rasterised straight from ``pipeline.floorplan`` plans (rooms, doorways and a few furniture blocks),
-so these run in seconds without Blender or a renderer.
+Maps are rasterised straight from ``pipeline.floor_layout`` plans (rooms with their joins, doorways and a few
+furniture blocks), so these run in seconds without Blender or a renderer.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from aclkit.scene_format import SceneLayout, TraversableMap, write_traversable_m
 from aclkit.synthetic import box_room
 from pipeline.basis_scan import Rooms, ScanFailed, WalkPlanner, plan_basis_scan, plan_checked_walk
 from pipeline.coverage import far_area, point_regions
-from pipeline.floorplan import plan_floor
+from pipeline.floor_layout import plan_floor
 from pipeline.scan_trajectory import (_coarse, plan_scan_walk, planning_grid, region_labels_from_map,
                                       region_labels_from_rooms)
 
@@ -41,7 +42,14 @@ def raster(floor, rng: np.random.Generator | None = None, blocks: int = 0) -> Tr
         free[max(r0, 0):max(r1, 0), max(c0, 0):max(c1, 0)] = value
 
     for r in floor.rooms:
-        box(r.x0 + RADIUS, r.x1 - RADIUS, r.y0 + RADIUS, r.y1 - RADIUS)
+        for c in r.cells:
+            box(c.x0 + RADIUS, c.x1 - RADIUS, c.y0 + RADIUS, c.y1 - RADIUS)
+        for j in r.joins:  # the open wall line between the room's cells, less the agent radius at its ends
+            x0, y0, x1, y1 = j.rect
+            if j.axis == "x":
+                box(x0 - RADIUS - RES, x1 + RADIUS + RES, y0 + RADIUS, y1 - RADIUS)
+            else:
+                box(x0 + RADIUS, x1 - RADIUS, y0 - RADIUS - RES, y1 + RADIUS + RES)
     doors = []
     for d in floor.doorways:
         lo, hi = d.center - d.width / 2 + RADIUS, d.center + d.width / 2 - RADIUS
@@ -53,25 +61,33 @@ def raster(floor, rng: np.random.Generator | None = None, blocks: int = 0) -> Tr
             box(lo, hi, d.wall_lo - RADIUS - RES, d.wall_hi + RADIUS + RES)
     if rng is not None:
         for r in floor.rooms:
+            if r.kind == "corridor":
+                continue  # furniture would block a corridor
             for _ in range(blocks):
+                c = r.cells[int(rng.integers(len(r.cells)))]
                 sx, sy = rng.uniform(0.4, 1.2, 2)
-                x0, y0 = rng.uniform(r.x0, r.x1 - sx), rng.uniform(r.y0, r.y1 - sy)
+                x0, y0 = rng.uniform(c.x0, c.x1 - sx), rng.uniform(c.y0, c.y1 - sy)
                 if any(x0 < dx1 and x0 + sx > dx0 and y0 < dy1 and y0 + sy > dy0 for dx0, dx1, dy0, dy1 in doors):
                     continue
+                before = free.copy()
                 box(x0 - RADIUS, x0 + sx + RADIUS, y0 - RADIUS, y0 + sy + RADIUS, False)
+                if ndimage.label(free)[1] > ndimage.label(before)[1]:
+                    free[:] = before  # furniture that would cut a room off is not placed there
     labels, n = ndimage.label(free)
     if n > 1:
         free = labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:]))
     return TraversableMap(free, RES, origin)
 
 
-def rects(floor) -> list[tuple[float, float, float, float]]:
-    return [(r.x0, r.y0, r.x1, r.y1) for r in floor.rooms]
+def rects(floor) -> list[list[tuple[float, float, float, float]]]:
+    """Each room's rectangles (its cells and joins)."""
+    return [r.rects for r in floor.rooms]
 
 
-def floors(n: int, small_exit: float = 1.0, rooms_min: int = 3, rooms_max: int = 4):
-    """``n`` procedural floor plans of 30-70 m^2 (acl-synthetic's sizes), most with a minimum-width exit."""
-    params = SceneParams(rooms_min=rooms_min, rooms_max=rooms_max, small_exit_probability=small_exit)
+def floors(n: int, small_exit: float = 1.0, rooms_min: int = 3, rooms_max: int = 4, **layout):
+    """``n`` procedural floor plans of 30-70 m^2 (acl-synthetic's sizes), most with a minimum-width exit;
+    ``layout`` overrides SceneParams' layout knobs (L-shaped rooms, open plan, corridors)."""
+    params = SceneParams(rooms_min=rooms_min, rooms_max=rooms_max, small_exit_probability=small_exit, **layout)
     out, seed = [], 0
     while len(out) < n:
         rng = np.random.default_rng(1000 + seed)
@@ -207,7 +223,7 @@ def test_surface_points_belong_to_the_room_they_face():
     floor = floors(1)[0]
     tmap = raster(floor)
     labels = region_labels_from_rooms(tmap, rects(floor))
-    r = floor.rooms[0]
+    r = floor.rooms[0].cells[0]
     # Points on room 0's wall faces (just inside its rectangle) at mid-height.
     pts = np.array([[r.x0 + 0.001, (r.y0 + r.y1) / 2, 1.2], [(r.x0 + r.x1) / 2, r.y0 + 0.001, 0.5]])
     assert point_regions(pts, tmap, labels).tolist() == [0, 0]
@@ -281,45 +297,90 @@ def test_without_room_labels_the_map_regions_still_reach_every_room(case):
     assert far_area(tmap, walk.trajectory.positions[walk.keyframes, :2], 2.0).share <= params.far_area_max_share
 
 
-def _scene_yaml(layout, recipe, spec, **stats):
-    from aclkit.scene_format import SceneMetadata, write_metadata
+def _scene_yaml(layout, floor, footprints=True, **meta):
+    """scene.yaml of a scene with ``floor``'s rooms (their footprints when ``footprints``)."""
+    from aclkit.scene_format import RoomFootprint, SceneMetadata, write_metadata
+    from pipeline.floorplan import outline
     from pipeline.scene_folder import GENERATOR
 
-    write_metadata(layout, SceneMetadata(scene_id=spec.scene_id, seed=spec.seed, recipe=recipe.name,
-                                         generator=GENERATOR, split=spec.split, rooms=len(stats["room_areas_m2"]),
-                                         statistics={"requested_seed": spec.seed, **stats}))
+    fps = [RoomFootprint(room=r.index, name=f"room {r.index} (office)", function="office", shape=r.shape,
+                         area_m2=round(r.area, 4), rectangles=[list(x) for x in r.rects],
+                         polygon=[list(p) for p in outline(r.rects)]) for r in floor.rooms]
+    write_metadata(layout, SceneMetadata(scene_id=layout.root.name, seed=1, recipe="r", generator=GENERATOR,
+                                         rooms=len(floor.rooms), room_footprints=fps if footprints else [], **meta))
 
 
-def test_a_procedural_scene_s_rooms_come_from_its_plan(tmp_path):
-    """The scan rebuilds the floor plan from scene.yaml's seed, checked against the recorded room areas."""
-    from aclkit.recipe import scene_specs
+def test_a_procedural_scene_s_rooms_come_from_scene_yaml(tmp_path):
+    """The scan reads the rooms scene.yaml records (no rebuilding from the seed); without them, map regions."""
+    from aclkit.scene_format import read_metadata
     from pipeline.basis_scan import scene_rooms
-    from pipeline.build_scene import area_target
 
-    recipe = load_recipe("acl-synthetic")
-    for spec in scene_specs(recipe):
-        area, _ = area_target(recipe, spec.scene_id, spec.split, spec.seed)
-        rng = np.random.Generator(np.random.PCG64(spec.seed))
-        p = recipe.scene
-        top = max(1, min(p.rooms_max, int(area // p.min_room_area_m2)))
-        try:
-            floor = plan_floor(p, area, int(rng.integers(min(p.rooms_min, top), top + 1)), rng)
-        except ValueError:
-            continue
-        if len(floor.rooms) >= 2:
-            break
-    layout = SceneLayout(tmp_path / spec.scene_id)
+    floor = next(f for f in floors(20, rooms_min=2, rooms_max=3, l_shaped_room_probability=1.0)
+                 if any(r.shape == "L" for r in f.rooms))
+    layout = SceneLayout(tmp_path / "scene")
     tmap = raster(floor)
-    _scene_yaml(layout, recipe, spec, room_areas_m2=[round(r.area, 4) for r in floor.rooms],
-                room_programs=["office"] * len(floor.rooms))
-    rooms = scene_rooms(layout, recipe, tmap)
-    assert rooms.source == "scene plan" and rooms.names[0] == "room 0 (office)"
+    _scene_yaml(layout, floor)
+    back = read_metadata(layout).room_footprints  # the footprints round-trip through the YAML
+    assert [fp.rectangles for fp in back] == [[list(x) for x in r.rects] for r in floor.rooms]
+    assert any(fp.shape == "L" and len(fp.polygon) == 6 for fp in back)
+    rooms = scene_rooms(layout, tmap, ScanParams())
+    assert rooms.source == "scene.yaml" and rooms.names[0] == "room 0 (office)"
     np.testing.assert_array_equal(rooms.labels, region_labels_from_rooms(tmap, rects(floor)))
-    # Recorded areas that do not match: the map's regions, and the reason.
-    _scene_yaml(layout, recipe, spec, room_areas_m2=[1.0] * len(floor.rooms))
-    rooms = scene_rooms(layout, recipe, tmap)
-    assert rooms.source == "traversable map" and "does not match" in rooms.note
-    # Rectangles recorded in scene.yaml are used as they are.
-    _scene_yaml(layout, recipe, spec, room_areas_m2=[1.0] * len(floor.rooms),
-                room_bounds_m=[list(r) for r in rects(floor)])
-    assert scene_rooms(layout, recipe, tmap).source == "scene plan"
+    # An L-shaped room is one region: both its cells carry its label.
+    lroom = next(r for r in floor.rooms if r.shape == "L")
+    for c in lroom.cells:
+        rc = tmap.world_to_cell(np.array([[(c.x0 + c.x1) / 2, (c.y0 + c.y1) / 2]]))[0]
+        assert rooms.labels[rc[0], rc[1]] == lroom.index
+    # No footprints recorded (an older scene, an imported mesh): the map's regions, and the reason.
+    _scene_yaml(layout, floor, footprints=False)
+    rooms = scene_rooms(layout, tmap, ScanParams())
+    assert rooms.source == "traversable map" and "no room footprints" in rooms.note
+
+
+def test_footprints_that_do_not_fit_are_a_format_error(tmp_path):
+    from aclkit.fileio import FormatError
+    from aclkit.scene_format import RoomFootprint, SceneMetadata, write_metadata
+
+    layout = SceneLayout(tmp_path / "scene")
+    bad = RoomFootprint(room=0, name="room 0", function="office", shape="L", area_m2=1.0,
+                        rectangles=[[1.0, 0.0, 0.0, 1.0]], polygon=[[0, 0], [1, 0], [1, 1], [0, 1]])
+    with pytest.raises(FormatError, match="rectangle"):
+        write_metadata(layout, SceneMetadata(scene_id="s", seed=1, recipe="r", generator="g", room_footprints=[bad]))
+    ok = dataclasses.replace(bad, rectangles=[[0.0, 0.0, 1.0, 1.0]])
+    with pytest.raises(FormatError, match="2 rooms"):
+        write_metadata(layout, SceneMetadata(scene_id="s", seed=1, recipe="r", generator="g", rooms=2,
+                                             room_footprints=[ok]))
+
+
+LAYOUTS = {"L-shaped": {"l_shaped_room_probability": 1.0, "open_plan_probability": 0.0},
+           "open-plan": {"open_plan_probability": 1.0},
+           "corridor": {"corridor_probability": 1.0, "rooms_min": 3, "rooms_max": 4}}
+
+
+@pytest.mark.parametrize("kind", sorted(LAYOUTS))
+def test_non_rectangular_rooms_and_corridors_are_entered_and_scanned(kind):
+    """Every room of plans with L-shaped rooms, open-plan rooms or a corridor gets keyframes in each of its
+    cells' share of the map, and the far-area bound holds."""
+    knobs = dict(LAYOUTS[kind])
+    lo, hi = knobs.pop("rooms_min", 2), knobs.pop("rooms_max", 3)
+    want = {"L-shaped": lambda r: r.shape == "L", "open-plan": lambda r: r.kind == "open-plan",
+            "corridor": lambda r: r.kind == "corridor"}[kind]
+    cases = [f for f in floors(30, small_exit=0.0, rooms_min=lo, rooms_max=hi, **knobs)
+             if any(want(r) for r in f.rooms)][:2]
+    assert cases
+    for i, floor in enumerate(cases):
+        tmap = raster(floor, np.random.default_rng(i), blocks=1)
+        labels = region_labels_from_rooms(tmap, rects(floor))
+        params = ScanParams()
+        walk = plan_scan_walk(tmap, labels, params, np.random.default_rng(i))
+        per_room = np.bincount(np.maximum(keyframe_rooms(tmap, labels, walk), 0), minlength=len(floor.rooms))
+        assert (per_room > 0).all(), per_room
+        far = far_area(tmap, walk.trajectory.positions[walk.keyframes, :2], params.far_radius_m)
+        assert far.share <= params.far_area_max_share
+        for r in floor.rooms:  # each cell of a two-cell room is mostly within reach of a keyframe
+            rc = np.argwhere(labels == r.index)
+            xy = tmap.cell_to_world(rc)
+            for c in r.cells:
+                mine = (xy[:, 0] > c.x0) & (xy[:, 0] < c.x1) & (xy[:, 1] > c.y0) & (xy[:, 1] < c.y1)
+                assert mine.any()
+                assert (~far.far[rc[mine, 0], rc[mine, 1]]).mean() > 0.5

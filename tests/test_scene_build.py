@@ -106,6 +106,31 @@ def test_metadata_records_seed_attempts_and_statistics(tiny):
 
 
 @pytest.mark.blender
+def test_scene_yaml_records_every_room_s_footprint_for_the_scan(tiny):
+    """scene.yaml holds each room's floor (rectangles, outline, function); the scan stage reads it there."""
+    from aclkit.recipe import ScanParams
+    from pipeline.basis_scan import scene_rooms
+
+    lay = tiny["layout"]
+    meta = read_metadata(lay)
+    assert len(meta.room_footprints) == meta.rooms == 1
+    (fp,) = meta.room_footprints
+    assert fp.function == meta.statistics["room_programs"][0] and fp.function in fp.name
+    x, y = np.asarray(fp.polygon, float).T
+    area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    assert area == pytest.approx(sum((r[2] - r[0]) * (r[3] - r[1]) for r in fp.rectangles), rel=1e-6)
+    assert area == pytest.approx(fp.area_m2, abs=1e-3) and area <= meta.area_m2 + 1e-3
+    tmap = read_traversable_map(lay.traversable_map)
+    free_xy = tmap.cell_to_world(np.argwhere(tmap.free))
+    inside = np.zeros(len(free_xy), bool)
+    for x0, y0, x1, y1 in fp.rectangles:
+        inside |= (free_xy[:, 0] >= x0) & (free_xy[:, 0] <= x1) & (free_xy[:, 1] >= y0) & (free_xy[:, 1] <= y1)
+    assert inside.all()  # the free space lies on the recorded floor
+    rooms = scene_rooms(lay, tmap, ScanParams())
+    assert rooms.source == "scene.yaml" and rooms.names == [fp.name]
+
+
+@pytest.mark.blender
 def test_same_seed_gives_identical_mesh_bytes(tiny):
     assert tiny["again"].returncode == 0, tiny["again"].stderr[-2000:]
     assert verify_manifest(tiny["root"] / "again") == []

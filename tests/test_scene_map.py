@@ -174,7 +174,7 @@ def test_written_mesh_reads_back_in_open3d_and_mitsuba(two_room_scene, tmp_path)
     scene = mi.load_file(str(layout.mitsuba_scene))
     assert len([s for s in scene.shapes() if s.is_emitter()]) == len(plan.lights)
     # Albedo seen by Mitsuba equals the vertex colours Open3D interpolates along the same rays.
-    r = plan.floor.rooms[0]
+    r = plan.floor.rooms[0].cells[0]
     eye = np.array([r.x0 + 0.6, r.y0 + 0.6, 1.0])
     target = np.array([r.x1, r.y1, 0.8])
     w, h = 40, 30

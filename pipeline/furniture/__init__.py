@@ -13,13 +13,14 @@ scenes get repetitive objects. ``Group`` bundles templates placed together
 One module per type: ``beds``, ``chairs`` (chairs, stools, office chairs),
 ``sofas`` (sofas, armchairs), ``tables`` (tables, coffee tables, desks),
 ``shelves``, ``cabinets`` (sideboards, wardrobes), ``lamps``, ``plants``,
-``radiators``, ``curtains``, ``decor`` (pictures, rugs, pillars); small
+``radiators``, ``curtains``, ``decor`` (pictures, rugs, pillars), ``kitchens``; small
 objects (books, vases, bowls, boxes, table lamps, pillows) in ``objects``.
 """
 
 from pipeline.furniture.base import MOUNTS, MaterialLibrary, Template
 from pipeline.furniture.factory import TemplateFactory
-from pipeline.furniture.groups import Group, Member, bed_set, desk_set, dining_set, picture_row, pillar_row, single
+from pipeline.furniture.groups import (Group, Member, bed_set, desk_set, dining_set, kitchen_set, lounge_set, picture_row,
+                                      pillar_row, single)
 
 __all__ = ["MOUNTS", "MaterialLibrary", "Template", "TemplateFactory", "Group", "Member", "single", "dining_set",
-           "desk_set", "bed_set", "picture_row", "pillar_row"]
+           "desk_set", "bed_set", "lounge_set", "kitchen_set", "picture_row", "pillar_row"]

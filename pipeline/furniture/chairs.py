@@ -79,7 +79,8 @@ def stool(f, rng: np.random.Generator) -> Template:
     for k in range(4):
         a = math.pi / 4 + k * math.pi / 2
         top = (c + 0.62 * r_seat * math.cos(a), c + 0.62 * r_seat * math.sin(a), seat_h - seat_t)
-        foot = (c + (r_seat + splay - 0.015) * math.cos(a), c + (r_seat + splay - 0.015) * math.sin(a), 0.0)
+        # A splayed rod's rounded foot reaches up to 6.5 mm below its end point: it ends that high, on the floor.
+        foot = (c + (r_seat + splay - 0.015) * math.cos(a), c + (r_seat + splay - 0.015) * math.sin(a), 0.0065)
         legs.append((top, foot))
         parts.append((rod(foot, top, 0.013, 8, r1=0.016), wood))
     zr = 0.3 * seat_h  # a ring of stretchers between the legs

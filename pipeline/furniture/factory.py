@@ -3,7 +3,7 @@
 Every random draw comes from the Generator passed to a builder; the types
 live in their own modules (``beds``, ``chairs``, ``sofas``, ``tables``,
 ``shelves``, ``cabinets``, ``lamps``, ``plants``, ``radiators``,
-``curtains``, ``decor``; small objects in ``objects``).
+``curtains``, ``decor``, ``kitchens``; small objects in ``objects``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ import itertools
 
 import numpy as np
 
-from pipeline.furniture import beds, cabinets, chairs, curtains, decor, lamps, plants, radiators, shelves, sofas, tables
+from pipeline.furniture import (beds, cabinets, chairs, curtains, decor, kitchens, lamps, plants, radiators, shelves,
+                               sofas, tables)
 from pipeline.furniture.base import MaterialLibrary, Template
 from pipeline.furniture.objects import top_objects
 
@@ -69,6 +70,9 @@ class TemplateFactory:
 
     def nightstand(self, rng: np.random.Generator) -> Template:
         return cabinets.nightstand(self, rng)
+
+    def kitchen(self, rng: np.random.Generator, units: int) -> Template:
+        return kitchens.kitchen_run(self, rng, units)
 
     def lamp(self, rng: np.random.Generator) -> Template:
         return lamps.lamp(self, rng)

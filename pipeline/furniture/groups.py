@@ -1,4 +1,5 @@
-"""Groups: templates placed together (a table with its chairs, a desk with its chair, rows of pictures or pillars).
+"""Groups: templates placed together by function (a bed with its nightstands, a desk with its chair, a sofa
+facing its coffee table, a table with its chairs, a kitchen run; rows of pictures or pillars).
 
 A member sits at ``offset`` (its quarter-turned footprint's corner in the
 group frame) and may be turned by ``yaw`` about its footprint's centre:
@@ -156,6 +157,45 @@ def bed_set(factory, rng: np.random.Generator) -> Group:
     if both:
         members.append(Member(stand, (x_bed + bw + gap, bd - sd, 0.0)))
     return Group("bed", "wall", members, fallback=single(bed, "wall"))
+
+
+def lounge_set(factory, rng: np.random.Generator) -> Group:
+    """A sofa against the wall facing a coffee table 0.35-0.50 m in front of it (the knee space people
+    leave), centred on it; half the time an armchair beside the sofa's end faces the table too. Where that
+    finds no spot, the sofa and table alone, then the sofa alone."""
+    sofa, table = factory.sofa(rng), factory.coffee_table(rng)
+    gap = draw(rng, 0.35, 0.5)
+    arm = factory.armchair(rng) if rng.uniform() < 0.5 else None
+    plain = _lounge(sofa, table, gap, None, 0.0)
+    plain.fallback = single(sofa, "wall")
+    if arm is None:
+        return plain
+    g = _lounge(sofa, table, gap, arm, draw(rng, 0.1, 0.2))
+    _turned_out(g.members, 0, rng, 20.0, {})
+    g.fallback = plain
+    return g
+
+
+def _lounge(sofa: Template, table: Template, gap: float, arm: Template | None, arm_gap: float) -> Group:
+    sw = sofa.bounds.size[0]
+    tw, td = table.bounds.size[0], table.bounds.size[1]
+    x_sofa = 0.0
+    members = []
+    if arm is not None:
+        aw, ad = arm.bounds.size[0], arm.bounds.size[1]
+        x_sofa = ad + arm_gap
+        # A quarter turn faces it along +x, towards the table; centred on the table's depth.
+        members.append(Member(arm, (0.0, td / 2 - aw / 2, 0.0), turns=1))
+    members += [Member(table, (x_sofa + (sw - tw) / 2, 0.0, 0.0)), Member(sofa, (x_sofa, td + gap, 0.0))]
+    return Group("lounge", "wall", members)
+
+
+def kitchen_set(factory, rng: np.random.Generator, units: int) -> Group:
+    """A kitchen run of ``units`` base units against a wall; a shorter run where the wall is too short."""
+    short = single(factory.kitchen(rng, max(2, units - 2)), "wall") if units > 3 else None
+    g = single(factory.kitchen(rng, units), "wall")
+    g.fallback = short
+    return g
 
 
 def picture_row(factory, rng: np.random.Generator, count: int) -> Group:

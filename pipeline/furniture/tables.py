@@ -75,7 +75,8 @@ def coffee_table(f, rng: np.random.Generator) -> Template:
     cx, cy = r * stretch, r
     for k in range(3):
         a = math.pi / 2 + 2 * math.pi * k / 3
-        foot = (cx + 0.8 * r * math.cos(a) * min(stretch, 1.1), cy + 0.8 * r * math.sin(a), 0.0)
+        # The splayed rod's rounded foot reaches 2 cm below its end point: it ends that high, on the floor.
+        foot = (cx + 0.8 * r * math.cos(a) * min(stretch, 1.1), cy + 0.8 * r * math.sin(a), 0.02)
         parts.append((rod(foot, (cx + 0.3 * r * math.cos(a), cy + 0.3 * r * math.sin(a), h - tt), 0.014, 8, r1=0.02), leg_mat))
     parts += top_objects(rng, f.lib, 2 * r * stretch, 2 * r, h, int(rng.binomial(3, f.clutter)), margin=0.2 * r + 0.05)
     return Template(f.key("coffee-table"), "table", parts)
