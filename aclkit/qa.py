@@ -32,14 +32,23 @@ One resumable stage, ``run_qa(stream_dir, out_dir, params)``, thin over pycolmap
    other). Consecutive keyframes that
    re-observe little of each other are flagged.
 
+6. (e) Tracking stream (``aclkit.qa_tracking``), where the caller passes one
+   (``pipeline.qa_stage`` does for a scene with a mesh): the keyframes are
+   mapped together with a rig of cameras rendered at instants along the scan
+   path; where the mapper reconstructs the path, the keyframes it registers
+   by their own images are Sim3-aligned to their given poses (ATE, rotation,
+   RPE, and the scale of the given poses against the metric path).
+
 SfM needs matchable texture and overlap. When fewer than
 ``sfm_min_frames_fraction`` of the frames have ``sfm_min_matched_keypoints``
 verified-matched keypoints, or incremental mapping (which ignores the given
 poses) cannot register ``min_registered_fraction`` of the frames (our
 synthetic keyframe streams of plain walls and periodic patterns, 60 degrees
-apart), SfM cannot vouch for the stream either way: the SfM verdicts (a)-(c)
-become warnings and (d) decides. It catches the same convention errors
-(flipped axes, mirrored worlds, wrong scale, a misplaced frame).
+apart), SfM on the keyframes cannot vouch for the stream either way: the SfM
+verdicts (a)-(c) become warnings, and (d) and, where it reconstructs the path,
+(e) decide. Both catch the convention errors (flipped axes, mirrored worlds,
+wrong scale, a misplaced frame) on their own. The report's ``vouched_by``
+names the checks that decided.
 
 Outputs in ``out_dir`` (``SceneLayout(root).qa`` for a scene): ``report.json``
 (every number, the thresholds, pass/fail with reasons, warnings, and the
@@ -60,16 +69,17 @@ Frames and units: poses are (4, 4) float64 ``world_from_cam`` (OpenCV
 camera axes, metres; ``aclkit.conventions``); errors in centimetres and
 degrees; reprojection errors in pixels.
 
-This module runs the stage (the work folder, the run, the depth check, the
-``aclkit qa`` sub-command and the dataset stage); the parts live beside it:
-``qa_colmap`` (the pycolmap steps and the Sim3 alignment), ``qa_report``
-(``report.json``'s classes and ``summary.md``) and ``qa_verdict`` (pass/fail
-reasons and warnings).
+This module runs QA (the work folder, the run, the depth check); the parts
+live beside it: ``qa_colmap`` (the pycolmap steps and the Sim3 alignment),
+``qa_tracking`` (the tracking stream's path, rig, mapping and numbers; the
+renderer is passed in), ``qa_report`` (``report.json``'s classes and
+``summary.md``) and ``qa_verdict`` (pass/fail reasons, warnings, which checks
+vouched). The ``aclkit qa`` command and the dataset stage are in
+``pipeline.qa_stage``, which gives a scene's stream its tracking stream.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -84,16 +94,16 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from aclkit import depth_consistency, fileio
+from aclkit import depth_consistency, fileio, qa_tracking
 from aclkit.conventions import Intrinsics, rotation_error_deg
 from aclkit.fileio import FormatError
-from aclkit import recipe as recipes
 from aclkit.qa_colmap import (MIN_FRAMES, align_to_given, colmap_output_to, depth_ratios, extract_and_match,
                               map_incrementally, read_matches, relative_errors, triangulate_given)
 from aclkit.qa_report import (COLMAP_LOG, MIN_DEPTH_SAMPLES, QA_VERSION, REPORT, SUMMARY, DepthQA, FrameQA,
                               MappingQA, PairQA, QAReport, TrackQA, TriangulationQA, read_report, render_summary,
                               sfm_coverage)
-from aclkit.qa_verdict import advise, judge
+from aclkit.qa_tracking import TrackedFrame, TrackingQA, TrackingStream
+from aclkit.qa_verdict import advise, judge, vouched_by
 from aclkit.recipe import QAParams, validate_qa
 from aclkit.scene_format import SceneLayout, frame_paths, list_frames, read_intrinsics
 
@@ -152,7 +162,7 @@ def stream_checksum(stream_dir: Path | str, names: list[str]) -> str:
 
 # What a QA work folder holds; only these are ever deleted from it (a --work folder may hold other files).
 _WORK_ENTRIES = ("fingerprint.txt", "database.db", "database.db-wal", "database.db-shm",
-                 "sfm.txt", "sfm.json", "sfm", "triangulated")
+                 "sfm.txt", "sfm.json", "sfm", "triangulated", "tracking")
 
 
 def _prepare_work(work: Path, fingerprint: str) -> bool:
@@ -179,7 +189,8 @@ def _mapping_fingerprint(fingerprint: str, params: QAParams) -> str:
 
 
 def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None = None,
-           overwrite: bool = False, work_dir: Path | str | None = None) -> QAReport:
+           overwrite: bool = False, work_dir: Path | str | None = None,
+           tracking: TrackingStream | None = None) -> QAReport:
     """Validate a stream folder's poses with pycolmap; write ``report.json`` and ``summary.md`` to ``out_dir``.
 
     Skips and returns the existing report unless ``overwrite``, or unless it
@@ -190,7 +201,9 @@ def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None 
     the database and SfM model, reused while the colour frames, intrinsics
     and settings are unchanged; by default a temporary folder is used and
     removed, so a scene's ``qa/`` slot holds only the two report files and
-    the log.
+    the log. ``tracking`` (ignored when ``params.tracking`` is off) adds
+    check (e); its ``checksum`` keys the report too, so the path or mesh
+    changed since is judged again.
     Raises FormatError for a missing or malformed stream (including poses
     that are not rigid, e.g. a world axis flipped without fixing the
     rotation) and ValueError for fewer than ``MIN_FRAMES`` frames. A stream
@@ -202,6 +215,11 @@ def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None 
     report_path = out_dir / REPORT
     names = list_frames(stream_dir)
     checksum = stream_checksum(stream_dir, names)  # before anything is read: a later edit makes it stale
+    tracking = tracking if params.tracking else None
+    if tracking is not None and len(tracking.keyframe_instants) != len(names):
+        raise ValueError(f"{stream_dir}: the tracking stream places {len(tracking.keyframe_instants)} keyframes, "
+                         f"the stream has {len(names)} frames")
+    tracking_checksum = "" if tracking is None else tracking.checksum
     if report_path.is_file() and not overwrite:
         try:
             old = read_report(report_path)
@@ -210,19 +228,52 @@ def run_qa(stream_dir: Path | str, out_dir: Path | str, params: QAParams | None 
         else:
             stale = [why for why, differs in [("QA version", old.qa_version != QA_VERSION),
                                               ("thresholds", old.thresholds != params),
-                                              ("stream", old.stream_checksum != checksum)] if differs]
+                                              ("stream", old.stream_checksum != checksum),
+                                              ("tracking stream", old.tracking_checksum != tracking_checksum)]
+                     if differs]
             if not stale:
                 log.info("QA report exists, skipping: %s", report_path)
                 return old
             log.info("recomputing QA: the report in %s was made for another %s", out_dir, " and ".join(stale))
     if work_dir is not None:
-        return _run_qa(stream_dir, out_dir, params, Path(work_dir), names, checksum)
+        return _run_qa(stream_dir, out_dir, params, Path(work_dir), names, checksum, tracking)
     with tempfile.TemporaryDirectory(prefix="aclkit-qa-") as tmp:
-        return _run_qa(stream_dir, out_dir, params, Path(tmp) / "work", names, checksum)
+        return _run_qa(stream_dir, out_dir, params, Path(tmp) / "work", names, checksum, tracking)
+
+
+def _run_tracking(work: Path, keyframe_db: Path, keyframe_fingerprint: str, stream_dir: Path,
+                  image_names: list[str], given: dict[str, np.ndarray], tracking: TrackingStream,
+                  params: QAParams) -> tuple[TrackingQA, dict[str, TrackedFrame]]:
+    """(e): render the rig, map it with the keyframes (cached under a fingerprint in ``work/tracking``), judge."""
+    folder = work / "tracking"
+    fingerprint = qa_tracking.tracking_fingerprint(keyframe_fingerprint, tracking, params)
+    stamp = folder / "fingerprint.txt"
+    if stamp.is_file() and stamp.read_text().strip() == fingerprint:
+        best = folder / "sfm" / "best"
+        rec = pycolmap.Reconstruction(best) if best.is_dir() else None
+        num_models = int(fileio.read_json(folder / "sfm.json")["num_models"])
+        log.info("reusing the tracking stream's model in %s", folder)
+    else:
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        t0 = time.perf_counter()
+        images = folder / "images"
+        qa_tracking.build_database(keyframe_db, folder / "database.db", images, stream_dir, image_names, tracking,
+                                   params)
+        rec, num_models = qa_tracking.map_tracking(folder / "database.db", images, folder / "sfm" / "models", params)
+        if rec is not None:
+            (folder / "sfm" / "best").mkdir(parents=True)
+            rec.write(folder / "sfm" / "best")
+        shutil.rmtree(images)  # the model is what a rerun reuses; the rendered frames are ~1 MB a second of path
+        fileio.write_json(folder / "sfm.json", {"num_models": num_models})
+        fileio.write_text(stamp, fingerprint + "\n")  # last: an interrupted run leaves no stamp
+        log.info("tracking stream: %d instants x %d cameras rendered and mapped in %.1f s", len(tracking.instants),
+                 params.tracking_cameras, time.perf_counter() - t0)
+    return qa_tracking.tracking_qa(rec, num_models, tracking, given, image_names, params)
 
 
 def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path, names: list[str],
-            checksum: str) -> QAReport:
+            checksum: str, tracking: TrackingStream | None) -> QAReport:
     """``run_qa`` after the skip check, with the work folder decided."""
     report_path = out_dir / REPORT
     t0 = time.perf_counter()
@@ -286,6 +337,12 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path, names
             fileio.write_text(sfm_stamp, sfm_fingerprint + "\n")
         sim, aligned, inliers = (None, {}, set()) if rec is None else align_to_given(rec, given, params)
         registered = set() if rec is None else {rec.images[i].name for i in rec.reg_image_ids()}
+
+        # (e) the mapping with the tracking stream
+        tracking_qa, tracked = None, {}
+        if tracking is not None:
+            tracking_qa, tracked = _run_tracking(work, database, fingerprint, stream_dir, image_names, given,
+                                                 tracking, params)
     pos_err = {n: 100.0 * float(np.linalg.norm(p[:3, 3] - given[n][:3, 3])) for n, p in aligned.items()}
     rot_err = {n: rotation_error_deg(p[:3, :3], given[n][:3, :3]) for n, p in aligned.items()}
     rpe = [relative_errors([given[a], given[b]], [aligned[a], aligned[b]])
@@ -325,16 +382,21 @@ def _run_qa(stream_dir: Path, out_dir: Path, params: QAParams, work: Path, names
                       triangulated=triangulated.get(img, 0), triangulated_fraction=fractions[img],
                       registered=img in registered, position_error_cm=pos_err.get(img),
                       rotation_error_deg=rot_err.get(img), sim3_inlier=img in inliers,
-                      depth_agreement=own[n], depth_support=support[n])
+                      depth_agreement=own[n], depth_support=support[n],
+                      tracked=tracked[img].registered if tracked else None,
+                      tracked_position_error_cm=tracked[img].position_error_cm if tracked else None,
+                      tracked_rotation_error_deg=tracked[img].rotation_error_deg if tracked else None)
               for n, img in zip(names, image_names)]
     report = QAReport(stream=stream_dir.name, num_frames=len(names), passed=False, reasons=[], warnings=[],
                       thresholds=params, intrinsics=asdict(intr), triangulation=tri_qa, mapping=map_qa,
                       trackability=track_qa, depth=depth_qa, sfm_applicable=False, pairs=pairs, frames=frames,
-                      stream_checksum=checksum, colmap_log=COLMAP_LOG)
+                      stream_checksum=checksum, colmap_log=COLMAP_LOG, tracking=tracking_qa,
+                      tracking_checksum="" if tracking is None else tracking.checksum)
     report.sfm_applicable = (sfm_coverage(report) >= params.sfm_min_frames_fraction
                              and map_qa.registered_fraction >= params.min_registered_fraction)
     report.reasons = judge(report)
     report.warnings = advise(report)
+    report.vouched_by = vouched_by(report)
     report.passed = not report.reasons
     # Round-trip through JSON so the returned report equals what a later run reads back.
     fileio.write_json(report_path, report.to_dict())
@@ -391,44 +453,3 @@ def default_out_dir(stream_dir: Path | str) -> Path:
     if stream_dir.parent.name == "basis":
         return SceneLayout(stream_dir.parent.parent).qa
     return stream_dir / "qa"
-
-
-def cmd_qa(args: argparse.Namespace) -> int:
-    """Run dataset QA on a stream folder; exit status 0 if it passes, 1 if it fails, 2 for bad input."""
-    params = QAParams()
-    if args.recipe is not None:
-        from aclkit.recipe import load_recipe
-
-        params = load_recipe(args.recipe).qa
-    out = Path(args.out) if args.out else default_out_dir(args.stream)
-    try:  # COLMAP's own log lines go to <out>/colmap.log, not the terminal
-        report = run_qa(args.stream, out, params, overwrite=args.overwrite,
-                        work_dir=Path(args.work) if args.work else None)
-    except FormatError:
-        raise  # the CLI's main reports it
-    except ValueError as e:
-        log.error("%s", e)
-        return 2
-    print(render_summary(report), end="")
-    return 0 if report.passed else 1
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register ``aclkit qa <stream> [--out DIR] [--overwrite]`` on the CLI's sub-parsers."""
-    s = subparsers.add_parser("qa", help="pycolmap QA of a posed stream: pose convention and trackability",
-                              description=cmd_qa.__doc__)
-    s.add_argument("stream", help="stream folder (intrinsics.yaml + frame-XXXXXX.{color.png,pose.txt})")
-    s.add_argument("--out", default=None, help="report folder (default: <scene>/qa for <scene>/basis/<stream>, else <stream>/qa)")
-    s.add_argument("--work", default=None, help="keep the database and SfM model here for reuse (default: a temporary folder)")
-    s.add_argument("--recipe", default=None, help="take the QA thresholds from this recipe (default: built-in)")
-    s.add_argument("--overwrite", action="store_true", help="recompute even if a report exists")
-    s.set_defaults(func=cmd_qa)
-    return s
-
-
-def stage_qa(spec: Any, recipe_file: Path, work: Path) -> str | None:
-    """Validate the dense basis stream's poses (pycolmap + depth consistency); a failed QA fails the scene."""
-    layout = SceneLayout(work)
-    plan = fileio.read_json(layout.scan_plan)
-    report = run_qa(layout.stream(plan["stream"]), layout.qa, recipes.load_recipe(recipe_file).qa)
-    return None if report.passed else "QA failed: " + "; ".join(report.reasons)

@@ -252,9 +252,11 @@ def align_to_given(rec: pycolmap.Reconstruction, given: dict[str, np.ndarray],
 
     Aligned poses are (4, 4) ``world_from_cam`` in the given world frame
     (metres): rotation R_sim R_sfm, centre s R_sim c_sfm + t. Only centres
-    enter the fit, so orientations remain an independent check.
+    enter the fit, so orientations remain an independent check. Registered
+    images without a given pose (a tracking stream's, when aligning the
+    keyframes) take no part.
     """
-    names = sorted(rec.images[i].name for i in rec.reg_image_ids())
+    names = sorted(rec.images[i].name for i in rec.reg_image_ids() if rec.images[i].name in given)
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     if len(names) < MIN_FRAMES:
         return None, {}, set()

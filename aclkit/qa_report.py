@@ -1,5 +1,5 @@
 """The dataset QA report: what ``report.json`` holds (per frame, per consecutive pair, and the numbers of the
-checks (a)-(d)), reading it back, and the Markdown summary written beside it."""
+checks (a)-(d) and of the tracking stream's mapping), reading it back, and the Markdown summary written beside it."""
 
 from __future__ import annotations
 
@@ -12,12 +12,13 @@ import pycolmap
 
 from aclkit import fileio
 from aclkit.fileio import FormatError
+from aclkit.qa_tracking import TrackingQA
 from aclkit.recipe import QAParams, from_dict
 
 REPORT = "report.json"
 SUMMARY = "summary.md"
 COLMAP_LOG = "colmap.log"  # COLMAP's own log lines (glog), beside the report rather than on the terminal
-QA_VERSION = 5  # bump when a metric's definition changes: old reports are then recomputed
+QA_VERSION = 6  # 6: the tracking stream's mapping and verdict, vouched_by; bump when a metric's definition changes: old reports are then recomputed
 MIN_DEPTH_SAMPLES = 100  # fewer triangulated observations with valid depth give no scale verdict
 
 
@@ -36,6 +37,11 @@ class FrameQA:
     sim3_inlier: bool = False
     depth_agreement: Optional[float] = None  # (d) best agreement of its own points with a frame; None: none overlaps
     depth_support: Optional[float] = None  # (d) fraction of the frames it overlaps (not found wrong) agreeing with it
+    # In the mapping with the tracking stream (None without one): registered by its own colour image, and its
+    # errors after the Sim3 of the registered keyframes to their given poses.
+    tracked: Optional[bool] = None
+    tracked_position_error_cm: Optional[float] = None
+    tracked_rotation_error_deg: Optional[float] = None
 
 
 @dataclass
@@ -129,6 +135,11 @@ class QAReport:
     pycolmap_version: str = field(default_factory=lambda: pycolmap.__version__)
     stream_checksum: str = ""  # of the stream judged (qa.stream_checksum); a report is reused only for the same one
     colmap_log: str = ""  # COLMAP's log of the run, relative to the report's folder ("" when none was kept)
+    tracking: Optional[TrackingQA] = None  # the mapping with the tracking stream; None without one
+    tracking_checksum: str = ""  # of the tracking stream's path, mesh and renderer ("" without one)
+    # The checks whose verdicts decided: "depth consistency", "pycolmap, keyframes" (checks (a)-(c)), "pycolmap,
+    # tracking stream"; a check not named could not vouch (its numbers are warnings).
+    vouched_by: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -180,11 +191,31 @@ def render_summary(report: QAReport) -> str:
         ("depth: agreement median", _num(report.depth.agreement_median, ".3f"), f">= {q.min_depth_agreement_median}"),
         ("depth: overlap median", _num(report.depth.overlap_median, ".3f"), ""),
     ]
+    tr = report.tracking
+    if tr is not None:
+        rows += [
+            ("tracking: instants / rig cameras / image size", f"{tr.instants} / {tr.cameras} / {tr.width}x{tr.height}, "
+             f"{tr.hfov_deg:g} deg ({tr.source})", ""),
+            ("tracking: registered instants", f"{tr.registered_instants_fraction:.2f} ({tr.registered_instants}/"
+             f"{tr.instants}), {tr.num_models} model(s)", f">= {q.min_registered_fraction}"),
+            ("tracking: registered images (rig and keyframes)", f"{tr.registered_images_fraction:.2f}", ""),
+            ("tracking: path ATE of the instants (cm)", _num(tr.tracking_ate_cm), f"<= {q.max_tracking_ate_cm}"),
+            ("tracking: keyframes registered by their images", f"{tr.keyframes_registered_fraction:.2f} "
+             f"({tr.keyframes_registered}/{report.num_frames})", f">= {q.min_keyframes_registered_fraction}"),
+            ("tracking: keyframe ATE (cm)", _num(tr.ate_cm), f"<= {q.max_ate_cm}"),
+            ("tracking: keyframe rotation error median / max (deg)",
+             f"{_num(tr.median_rotation_error_deg)} / {_num(tr.max_rotation_error_deg)}",
+             f"max <= {q.max_rotation_error_deg}"),
+            ("tracking: keyframe RPE (cm / deg)", f"{_num(tr.rpe_translation_cm)} / {_num(tr.rpe_rotation_deg)}",
+             f"<= {q.max_rpe_translation_cm} / {q.max_rpe_rotation_deg}"),
+            ("tracking: scale of the given poses / the path's", _num(tr.scale_ratio, ".3f"), f"1 +- {q.max_scale_error}"),
+        ]
     lines = [f"# QA: {report.stream}", "",
              f"**{'PASSED' if report.passed else 'FAILED'}** - {report.num_frames} frames, "
              f"pycolmap {report.pycolmap_version}", "",
              f"Stream checksum (SHA-256 of its frames, poses and intrinsics): `{report.stream_checksum[:16]}`"
              + (f"; COLMAP's log: `{report.colmap_log}`" if report.colmap_log else ""), ""]
+    lines += [f"Checks that could vouch: {'; '.join(report.vouched_by) or 'none'}", ""]
     if report.reasons:
         lines += ["Reasons:", ""] + [f"- {r}" for r in report.reasons] + [""]
     if report.warnings:

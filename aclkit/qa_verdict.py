@@ -1,5 +1,6 @@
 """The verdict of a dataset QA report: the reasons a stream fails its thresholds (depth consistency always,
-the pycolmap checks (a)-(c) where SfM applies) and the warnings worth a look."""
+the pycolmap checks (a)-(c) where SfM on the keyframes applies, the tracking stream's mapping where it
+reconstructed the scan path), the checks that could vouch, and the warnings worth a look."""
 
 from __future__ import annotations
 
@@ -18,6 +19,61 @@ def judge(report: QAReport) -> list[str]:
     reasons = judge_depth(report)
     if report.sfm_applicable:
         reasons += judge_sfm(report)
+    if tracking_vouches(report):
+        reasons += judge_tracking(report)
+    return reasons
+
+
+def tracking_vouches(report: QAReport) -> bool:
+    """The mapping with the tracking stream reconstructed the scan path, so its keyframe verdicts count."""
+    return report.tracking is not None and report.tracking.could_vouch
+
+
+def vouched_by(report: QAReport) -> list[str]:
+    """The checks whose verdicts decide the stream (``QAReport.vouched_by``)."""
+    checks = ["depth consistency"] if report.depth.pairs_checked else []
+    if report.sfm_applicable:
+        checks.append("pycolmap, keyframes")
+    if tracking_vouches(report):
+        checks.append("pycolmap, tracking stream")
+    return checks
+
+
+def judge_tracking(report: QAReport) -> list[str]:
+    """The verdicts of the mapping with the tracking stream, on the keyframes' given poses."""
+    q, t = report.thresholds, report.tracking
+    reasons = []
+    if t.keyframes_registered_fraction < q.min_keyframes_registered_fraction:
+        reasons.append(f"tracking stream: the mapping registered {t.keyframes_registered}/{report.num_frames} "
+                       f"keyframes by their own images ({t.keyframes_registered_fraction:.2f} < "
+                       f"{q.min_keyframes_registered_fraction}): the keyframe images do not fit the scan path")
+    if t.ate_cm is None:
+        if t.keyframes_registered >= MIN_FRAMES:
+            reasons.append("tracking stream: no similarity transform aligns the registered keyframes to their "
+                           "given poses")
+        return reasons
+    if t.ate_cm > q.max_ate_cm:
+        reasons.append(f"tracking stream: keyframe ATE {t.ate_cm:.1f} cm > {q.max_ate_cm} cm after Sim3 alignment")
+    far = [f.name for f in report.frames
+           if f.tracked_position_error_cm is not None and f.tracked_position_error_cm > q.max_frame_position_error_cm]
+    if far:
+        reasons.append(f"tracking stream: {len(far)} keyframe(s) with centre error > {q.max_frame_position_error_cm} "
+                       f"cm after alignment: {_fmt_frames(far)}")
+    turned = [f.name for f in report.frames
+              if f.tracked_rotation_error_deg is not None and f.tracked_rotation_error_deg > q.max_rotation_error_deg]
+    if turned:
+        reasons.append(f"tracking stream: {len(turned)} keyframe(s) with rotation error > {q.max_rotation_error_deg} "
+                       f"deg after alignment (median {t.median_rotation_error_deg:.1f} deg; camera axis "
+                       f"convention?): {_fmt_frames(turned)}")
+    if t.rpe_translation_cm is not None and t.rpe_translation_cm > q.max_rpe_translation_cm:
+        reasons.append(f"tracking stream: keyframe RPE translation {t.rpe_translation_cm:.1f} cm > "
+                       f"{q.max_rpe_translation_cm} cm")
+    if t.rpe_rotation_deg is not None and t.rpe_rotation_deg > q.max_rpe_rotation_deg:
+        reasons.append(f"tracking stream: keyframe RPE rotation {t.rpe_rotation_deg:.1f} deg > "
+                       f"{q.max_rpe_rotation_deg} deg")
+    if t.scale_ratio is not None and abs(t.scale_ratio - 1.0) > q.max_scale_error:
+        reasons.append(f"tracking stream: the given poses are {t.scale_ratio:.3f} x the scan path's metric scale "
+                       f"(|ratio - 1| > {q.max_scale_error}): poses in other units?")
     return reasons
 
 
@@ -111,8 +167,20 @@ def advise(report: QAReport) -> list[str]:
                      f"{q.sfm_min_matched_keypoints} verified-matched keypoints (needed: {q.sfm_min_frames_fraction}) "
                      f"and incremental mapping registered {report.mapping.registered_fraction:.2f} of them (needed: "
                      f"{q.min_registered_fraction}; textureless or periodic surfaces, keyframes with little "
-                     f"overlap); its verdicts are warnings here and the depth check decides")
+                     f"overlap); its verdicts are warnings here and the depth check "
+                     f"{'and the tracking stream decide' if tracking_vouches(report) else 'decides'}")
         notes += [f"SfM: {r}" for r in judge_sfm(report)]
+    tr = report.tracking
+    if tr is not None and not tr.could_vouch:
+        notes.append(f"pycolmap with the tracking stream cannot vouch for this stream: {tr.why_not}; its "
+                     f"verdicts are warnings here")
+        notes += judge_tracking(report)
+    elif tr is not None:
+        unplaced = [f.name for f in report.frames if f.tracked is False]
+        if unplaced:
+            notes.append(f"{len(unplaced)} keyframe(s) that the mapping with the tracking stream did not register "
+                         f"by their own images (textureless views?) are judged by the depth check alone: "
+                         f"{_fmt_frames(unplaced)}")
     if report.depth.unchecked_frames:
         notes.append(f"{len(report.depth.unchecked_frames)} frame(s) overlap no other frame in depth and were not "
                      f"checked: {_fmt_frames(report.depth.unchecked_frames)}")

@@ -186,6 +186,29 @@ class QAParams:
     min_depth_agreement_median: float = 0.5
     min_frame_depth_agreement: float = 0.5  # a frame must agree this well with at least one overlapping frame
     min_consecutive_overlap: float = 0.05  # consecutive keyframes re-observing less of each other are flagged
+    # The tracking stream (aclkit.qa_tracking): where the scene has a mesh, pycolmap maps the keyframes together
+    # with a rig of cameras rendered by the fast renderer at instants along the scan path, as a SLAM tracker
+    # would have seen it between keyframes. Four 100-degree cameras see around an instant that faces a plain wall.
+    tracking: bool = True  # False: the keyframe-only checks and the depth check, as for a stream without a mesh
+    tracking_step_m: float = 0.15  # an instant at least every 15 cm ...
+    # ... and every 15 degrees of the path through the keyframes. Coarser paths map faster but less surely:
+    # at 20 cm / 20 deg mini-test-00's mapping misplaces a keyframe by 27 cm, at 30 cm / 30 deg a third of the path.
+    tracking_step_deg: float = 15.0
+    tracking_cameras: int = 4  # rig cameras per instant, 360 / tracking_cameras degrees apart about the vertical
+    tracking_hfov_deg: float = 100.0  # horizontal field of view of each rig camera
+    tracking_width: int = 320  # rig image size (pixels); 320 x 240 keeps the stage well under 2 min a scene
+    tracking_height: int = 240
+    tracking_max_num_features: int = 512  # SIFT keypoints per rig image (fewer points: faster bundle adjustment)
+    tracking_overlap: int = 5  # each rig image is matched with its camera's next 5 instants
+    # The mapper must reconstruct the path, or pycolmap cannot vouch: min_registered_fraction of the instants and
+    # their centres within this of the path after a Sim3.
+    max_tracking_ate_cm: float = 10.0
+    # Keyframes registered by their own colour images; one filling its view with a plain wall is placed by no
+    # image method (acl-synthetic test-00: 27 of 36 registered, mini-test-00: 15 of 32), and the depth check
+    # judges it. Keyframe images that do not show the planned views (a render-stage error) register none.
+    min_keyframes_registered_fraction: float = 0.25
+    # |scale of the given poses / the path's metric scale - 1|: poses in other units (a Sim3 alone hides them).
+    max_scale_error: float = 0.05
 
 
 @dataclass
@@ -499,6 +522,14 @@ def validate_qa(q: QAParams, where: Path | str) -> QAParams:
     need(q.min_pair_inliers >= 0, "min_pair_inliers", "must be >= 0")
     need(q.sfm_min_matched_keypoints >= 0, "sfm_min_matched_keypoints", "must be >= 0")
     need(q.depth_stride >= 1, "depth_stride", "must be >= 1")
+    for key in ("tracking_step_m", "tracking_step_deg", "max_tracking_ate_cm", "max_scale_error"):
+        need(getattr(q, key) > 0, key, "must be > 0")
+    need(1 <= q.tracking_cameras <= 12, "tracking_cameras", "must lie in [1, 12]")
+    need(10.0 <= q.tracking_hfov_deg <= 150.0, "tracking_hfov_deg", "must lie in [10, 150] degrees (pinhole)")
+    need(q.tracking_width >= 64 and q.tracking_height >= 48, "tracking_width", "rig images must be >= 64 x 48")
+    need(q.tracking_max_num_features >= 100, "tracking_max_num_features", "must be >= 100")
+    need(q.tracking_overlap >= 1, "tracking_overlap", "must be >= 1")
+    need(0.0 <= q.min_keyframes_registered_fraction <= 1.0, "min_keyframes_registered_fraction", "must lie in [0, 1]")
     need(q.depth_min_projected >= 1, "depth_min_projected", "must be >= 1")
     for key in ("depth_tolerance_m", "depth_tolerance_rel", "depth_max_pair_distance_m"):
         need(getattr(q, key) > 0, key, "must be > 0")

@@ -2,7 +2,7 @@
 
 The registry names each stage's function as a ``"module:function"`` path: the
 core only knows the names, and each stage's code lives with the package that
-owns its outputs (``pipeline.stages``, ``policy.scene.model``, ``aclkit.qa``,
+owns its outputs (``pipeline.stages``, ``policy.scene.model``, ``pipeline.qa_stage``,
 ...). ``orchestrate.build`` imports and runs them. To add a stage: write
 ``stage_<name>(spec, recipe_file, work) -> str | None`` (None on success,
 else the reason it failed) in its package, add it to ``SCENE_STAGES``,
@@ -34,7 +34,7 @@ SCENE_STAGES: dict[str, str] = {
     "render": "pipeline.stages:stage_render",
     "shade": "pipeline.vertex_lighting:stage_shade",
     "model": "policy.scene.model:stage_model",
-    "qa": "aclkit.qa:stage_qa",
+    "qa": "pipeline.qa_stage:stage_qa",
     "relocaliser": "policy.relocaliser.tool:stage_relocaliser",
     "uncertainty": "policy.scene_uncertainty.stage:stage_uncertainty",
 }
@@ -49,7 +49,7 @@ STAGE_NEEDS: dict[str, tuple[str, ...]] = {
     "render": ("scan",),
     "shade": ("render",),  # calibrated against the Cycles frames
     "model": ("render",),
-    "qa": ("render",),
+    "qa": ("render", "shade"),  # the tracking stream is rendered from the lit mesh
     "relocaliser": ("render",),
     "uncertainty": ("shade", "model", "relocaliser"),
 }
@@ -91,7 +91,7 @@ STAGE_VERSIONS: dict[str, int] = {
     "render": 1,
     "shade": 1,
     "model": 2,  # 2: canonical vertex and point order (byte-deterministic), duplicate vertices merged
-    "qa": 2,  # 2: the report is keyed on the stream's checksum; frames outvoted by their overlaps fail by name
+    "qa": 3,  # 3: pycolmap maps the keyframes with a tracking stream rendered along the scan path; vouched_by
     "relocaliser": 1,
     "uncertainty": 3,  # 2: lattice format 2 with the stop rules' evidence; 3: U_cd from the scene model
 }

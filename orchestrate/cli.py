@@ -140,11 +140,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="7-Scenes only: code for invalid depth (default 65535, as the original release)")
     s.set_defaults(func=cmd_export)
 
-    from aclkit import qa  # these register their own sub-commands and options
-    from eval import cli as eval_cli
+    from eval import cli as eval_cli  # these register their own sub-commands and options
+    from pipeline import qa_stage
     from policy.relocaliser import tool as relocalise_tool
 
-    qa.add_parser(sub)
+    qa_stage.add_parser(sub)
     relocalise_tool.add_parser(sub)
     eval_cli.add_parser(sub)
 

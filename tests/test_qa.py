@@ -96,6 +96,8 @@ def test_true_poses_pass_with_tight_numbers(workspace):
     r = _qa(workspace, "true")
     assert r.passed and r.reasons == [] and r.warnings == [], (r.reasons, r.warnings)
     assert r.num_frames == len(FRAMES) and [f.name for f in r.frames] == FRAMES
+    # Real video: pycolmap on the frames alone vouches (no scene mesh, so no tracking stream).
+    assert r.vouched_by == ["depth consistency", "pycolmap, keyframes"] and r.tracking is None
     t, m, k = r.triangulation, r.mapping, r.trackability
     assert t.mean_reprojection_error_px < 2.0 and t.num_points3d > 1000
     assert t.median_triangulated_fraction > 0.2 and t.frames_with_observations_fraction == 1.0
@@ -149,7 +151,7 @@ def test_changed_thresholds_recompute_the_report(workspace):
 
 def test_blender_camera_convention_fails_on_rotation_and_triangulation(workspace):
     r, true = _qa(workspace, "blender"), _qa(workspace, "true")
-    assert not r.passed
+    assert not r.passed and "pycolmap, keyframes" in r.vouched_by  # pycolmap's verdict counts, and fails
     # Centres are untouched, so ATE agrees with the true stream's; every camera is turned about 180 deg.
     assert r.mapping.ate_cm == pytest.approx(true.mapping.ate_cm, abs=0.01)
     assert r.mapping.median_rotation_error_deg > 150.0
@@ -160,14 +162,14 @@ def test_blender_camera_convention_fails_on_rotation_and_triangulation(workspace
 
 def test_mirrored_world_axis_fails(workspace):
     r = _qa(workspace, "mirror")
-    assert not r.passed
+    assert not r.passed and "pycolmap, keyframes" in r.vouched_by
     assert r.triangulation.median_triangulated_fraction < 0.05 and _any(r.reasons, "wrong pose convention")
     assert r.mapping.median_rotation_error_deg > 45.0 and _any(r.reasons, "rotation error")
 
 
 def test_shuffled_poses_fail(workspace):
     r = _qa(workspace, "shuffled")
-    assert not r.passed
+    assert not r.passed and "pycolmap, keyframes" in r.vouched_by
     assert r.mapping.ate_cm > 20.0 and _any(r.reasons, "ATE")
     assert r.mapping.rpe_translation_cm > 10.0 and _any(r.reasons, "RPE translation")
     assert r.triangulation.median_triangulated_fraction < 0.05
@@ -234,6 +236,7 @@ def test_a_frame_that_triangulates_nothing_fails_only_if_sfm_cannot_vouch_for_it
 
 def test_poses_in_other_units_than_depth_fail_on_the_depth_ratio(workspace):
     r, true = _qa(workspace, "feet"), _qa(workspace, "true")
+    assert "pycolmap, keyframes" in r.vouched_by
     # 7-Scenes' true ratio is about 1.13: colour is not registered to depth and its focal length is not 585 px.
     assert abs(true.triangulation.depth_ratio_median - 1.0) < 0.2 and true.triangulation.depth_samples > 1000
     assert r.triangulation.depth_ratio_median == pytest.approx(true.triangulation.depth_ratio_median / 0.3048, rel=0.05)
@@ -346,8 +349,10 @@ def test_recipe_qa_section_is_typed_and_range_checked(tmp_path):
 def test_cli_subcommand_reports_and_sets_the_exit_status(workspace, capsys):
     _qa(workspace, "true")
     _qa(workspace, "blender")
+    from pipeline.qa_stage import add_parser
+
     parser = argparse.ArgumentParser(prog="aclkit")
-    qa.add_parser(parser.add_subparsers(dest="command", required=True))
+    add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["qa", str(workspace["stream"]), "--out", str(workspace["root"] / "qa-true")])
     assert args.func(args) == 0  # the existing report is reused
     assert "**PASSED**" in capsys.readouterr().out

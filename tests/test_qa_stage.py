@@ -25,6 +25,7 @@ from aclkit.exchange import import_7scenes
 from aclkit.recipe import SceneSpec
 from aclkit.scene_format import SceneLayout, frame_paths, list_frames, partial_folder
 from aclkit.stages import stage_marker
+from pipeline.qa_stage import stage_qa
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES = [f"frame-{i:06d}" for i in range(40, 241, 8)][:8]
@@ -93,7 +94,7 @@ def test_an_edited_pose_is_judged_again_by_the_stage(built, tmp_path):
     pose = fileio.read_pose(pose_file)
     pose[:3, 3] += np.array([0.6, -0.4, 0.0])  # 72 cm
     fileio.write_pose(pose_file, pose)
-    problem = qa.stage_qa(SPEC, built["recipe"], scene)  # the stage passes no overwrite
+    problem = stage_qa(SPEC, built["recipe"], scene)  # the stage passes no overwrite
     assert problem is not None and problem.startswith("QA failed: ") and moved in problem, problem
     # The report records what it judged: the old one the stream as built, the new one the edited stream.
     assert old.stream_checksum != qa.stream_checksum(stream, list_frames(stream))
@@ -102,5 +103,5 @@ def test_an_edited_pose_is_judged_again_by_the_stage(built, tmp_path):
     assert report.depth.bad_frames == [moved]
     # The pose put right: the failed report is not kept either.
     pose_file.write_bytes(right)
-    assert qa.stage_qa(SPEC, built["recipe"], scene) is None
+    assert stage_qa(SPEC, built["recipe"], scene) is None
     assert qa.read_report(layout.qa / qa.REPORT) == old
