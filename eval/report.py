@@ -5,7 +5,8 @@ rule's folder ``out/<rule>/results/`` (``eval.cli --stop-rule ambiguity,paper``)
 
     report.html       self-contained: every picture base64-embedded, no external file or script
     report.md         the same content; pictures in figures/
-    metrics.json      every number of the report (tables, curves, per-scene, timings, settings; per rule)
+    metrics.json      every number of the report (tables, curves, per-scene, timings, settings; per rule), and
+                      the oracle ceiling (``eval.oracle``: not a method; its answers cached in oracle_ceiling.json)
     metrics.csv       one row per stop rule x stream x method (overall)
     per_scene.csv     one row per stop rule x stream x method x scene
     curve.csv         accuracy at every maximum step length, per stop rule x stream x method
@@ -39,6 +40,7 @@ from typing import Any
 from aclkit import fileio
 from aclkit.fileio import FormatError
 from eval import methods as M
+from eval.oracle import ceiling_line, results_ceilings
 from eval.report_findings import cost_lines, diagnostics, gap_lines, missing_methods, settings_summary
 from eval.report_metrics import compute_metrics, rule_differences
 from eval.report_plots import Figure, curve_figure, frames_figure, stream_curve_figure, trajectory_figure
@@ -216,6 +218,9 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
         with fileio.atomic_path(fig_dir / f"{f.name}.png") as tmp:
             tmp.write_bytes(f.png)
 
+    # The ceiling of any policy on these starts (the primary rule's; not a method: eval/oracle.py), cached
+    # beside the report so that rewriting the report does not search again.
+    ceiling = results_ceilings(res, cache=out / "oracle_ceiling.json")
     settings = res.headers[0].get("protocol", {})
     summary_text, _ = settings_summary(settings, res)
     if multi:
@@ -238,6 +243,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
                            ("p", summary_text)] + [("note", n) for n in warnings]
     blocks += [("h2", "Results"), ("h3", f"Table 1. {titles[0]}"), ("table", tables[titles[0]])]
     blocks += [("caption", n) for n in table_notes]
+    blocks += [("caption", ceiling_line(ceiling, _max_steps(res)))]
     blocks += [("h3", "Figure 1. Accuracy against the maximum step length")] + [("fig", f) for f in curves]
     blocks += [("h3", f"Table 2. {titles[1]}"), ("table", tables[titles[1]])]
     blocks += [("h3", "Where we stand against the paper"), ("ul", gap)]
@@ -246,7 +252,7 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
 
     per_scene = scene_tables(metrics, start_distance={
         scene: read_start_distance(d) if d is not None and d.is_dir() else None for scene, d in
-        ((scene, res.scene_dirs.get(scene)) for scene in res.scenes)})
+        ((scene, res.scene_dirs.get(scene)) for scene in res.scenes)}, ceiling=ceiling["scenes"])
     outcomes = {"header": [], "rows": []}
     for rule, m in by_metrics.items():
         t = outcome_table(m, rule if multi else None)
@@ -275,7 +281,8 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
         extra.update({"by_rule": by_metrics, "rule_differences": differences})
     fileio.write_json(paths["metrics"], {"tables": tables, "per_scene_table": per_scene, "timing_table": timing,
                                          "outcome_table": outcomes, "gap": gap, "notes": table_notes + warnings,
-                                         "run": runs[primary], "protocol": settings, **extra, **metrics})
+                                         "run": runs[primary], "protocol": settings,
+                                         "oracle_ceiling": ceiling, **extra, **metrics})
     _write_metric_csvs(paths, by_metrics)
     return paths
 

@@ -118,20 +118,33 @@ def start_distance_cell(d: StartDistance | None) -> str:
     return f"{d.used_m:g}" + (f" (relaxed from {d.requested_m:g})" if d.relaxed else "")
 
 
+CEILING_COLUMN = "Oracle ceiling (not a method) acc / #steps"
+
+
+def ceiling_cell(c: dict[str, Any] | None) -> str:
+    """A scene's oracle ceiling (``eval.oracle.scene_ceiling``) as "acc / #steps"; n/a when it has none."""
+    if not c or "unavailable" in c:
+        return "n/a"
+    return f"{fmt(c['accuracy'], 1)} / {fmt(c['steps'], 1)}"
+
+
 def scene_table(metrics: dict[str, Any], stream: str = "dense",
                 start_distance: dict[str, StartDistance | None] | None = None,
-                methods: list[str] | None = None) -> dict[str, Any]:
+                methods: list[str] | None = None, ceiling: dict[str, Any] | None = None) -> dict[str, Any]:
     """Accuracy and steps per scene and method (``methods``: those only); with ``start_distance`` (scene id ->
     the uncertainty stage's record) a column says how far from every well-localised cell the scene's test
-    starts are."""
+    starts are; with ``ceiling`` (scene id -> ``eval.oracle.scene_ceiling``) a column gives the oracle's
+    ceiling, beside the methods and never as one of them."""
     rows = [r for r in metrics["per_scene"] if r["stream"] == stream]
     methods = methods or sorted({r["method"] for r in rows}, key=method_order)
     scenes = sorted({r["scene"] for r in rows})
     header = ["Scene"] + (["Start distance (m)"] if start_distance is not None else [])
+    header += [CEILING_COLUMN] if ceiling is not None else []
     header += [f"{label(m)} acc / #steps" for m in methods]
     table_rows = []
     for s in scenes:
         row = [s] + ([start_distance_cell(start_distance.get(s))] if start_distance is not None else [])
+        row += [ceiling_cell(ceiling.get(s))] if ceiling is not None else []
         for m in methods:
             hit = [r for r in rows if r["scene"] == s and r["method"] == m]
             row.append(f"{fmt(hit[0]['accuracy'], 1)} / {fmt(hit[0]['steps'], 1)}" if hit else "")
@@ -144,12 +157,13 @@ SCENE_TABLE_METHODS = 5  # methods per per-scene table: a table per group keeps 
 
 def scene_tables(metrics: dict[str, Any], stream: str = "dense",
                  start_distance: dict[str, StartDistance | None] | None = None,
-                 per_table: int = SCENE_TABLE_METHODS) -> list[dict[str, Any]]:
-    """``scene_table`` split into tables of at most ``per_table`` methods each (every one with the scene and
-    start-distance columns), in method order."""
+                 per_table: int = SCENE_TABLE_METHODS, ceiling: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """``scene_table`` split into tables of at most ``per_table`` methods each (every one with the scene,
+    start-distance and ceiling columns), in method order."""
     methods = sorted({r["method"] for r in metrics["per_scene"] if r["stream"] == stream}, key=method_order)
-    return [scene_table(metrics, stream, start_distance, methods[i:i + per_table])
-            for i in range(0, len(methods), per_table)] or [scene_table(metrics, stream, start_distance)]
+    return [scene_table(metrics, stream, start_distance, methods[i:i + per_table], ceiling)
+            for i in range(0, len(methods), per_table)] or [scene_table(metrics, stream, start_distance,
+                                                                       ceiling=ceiling)]
 
 
 def timing_table(metrics: dict[str, Any], run: dict[str, Any] | None) -> dict[str, Any]:

@@ -517,3 +517,62 @@ def test_cached_versus_live_agreement_compares_per_frame_verdicts(toy):
     assert any(s["frame_confident"] and not s["confident"] for e in eps for s in e.trace)  # the rules differ
     agreement = step_agreement([str(toy.root)], eps, cfg)["cached_vs_live"]
     assert agreement["steps"] > 6 and agreement["stop_rule_agreement"] == 1.0  # same cache: the same verdicts
+
+
+# ------------------------------------------------------------------- the fast paths (issue 25)
+
+
+def test_the_static_point_hitter_finds_exactly_the_hits_of_point_hits():
+    from policy.agent.observations import PointHitter, point_hits
+
+    rng = np.random.default_rng(5)
+    scene_pts = rng.uniform(0, 3, (300, 3))
+    scene_pts[:40] = scene_pts[40:80] + rng.normal(0, 0.02, (40, 3))  # clusters: several scene points per ball
+    for radius in (0.05, 0.1, 0.3):
+        hitter = PointHitter(scene_pts, radius)
+        for _ in range(5):
+            frame = rng.uniform(-0.5, 3.5, (2000, 3))
+            # Points at exactly the radius and just inside it from some scene points (the strict "< radius").
+            d = rng.normal(size=(50, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            frame = np.vstack([frame, scene_pts[:50] + radius * d, scene_pts[50:100] + 0.999 * radius * d])
+            np.testing.assert_array_equal(hitter(frame), point_hits(scene_pts, frame, radius))
+        assert not hitter(np.zeros((0, 3))).any()
+        # The voxel filter is conservative: every frame point within the radius of a scene point passes it.
+        near = point_hits(frame, scene_pts, radius)  # frame points near some scene point
+        assert hitter.candidates(frame)[near].all()
+
+
+def test_the_cached_distance_maps_are_the_plain_ones(toy):
+    env = make(toy)
+    env.reset(seed=0)
+    m = env.scene_maps()
+
+    def plain(positions):
+        rc = m.window.world_to_cell(np.array(positions))
+        anchors = m.centres[rc[:, 0], rc[:, 1]]
+        d = np.full(m.u_cd.shape, np.inf)
+        for a in anchors:
+            d = np.minimum(d, np.hypot(m.centres[..., 0] - a[0], m.centres[..., 1] - a[1]))
+        return np.clip(d / m.window.side_m, 0.0, 1.0).astype(np.float32)
+
+    rng = np.random.default_rng(0)
+    for n in (1, 3, 5, 5):
+        pos = [rng.uniform(0, 4, 2) for _ in range(n)]
+        for _ in range(2):  # the second time from the cache
+            np.testing.assert_array_equal(m.distance_map(pos), plain(pos))
+    assert m.distance_map([]).min() == 1.0
+
+
+def test_the_depth_only_render_is_the_frames_depth(toy):
+    from policy.agent.env import fast_renderer, hit_intrinsics, scene_data
+    from aclkit.conventions import world_from_cam_planar
+
+    c = EnvConfig()
+    data = scene_data(str(toy.root), c.hard_start_distance_m, c.hard_start_ucd)
+    r = fast_renderer(str(data.root), hit_intrinsics(data.intr, c.observation.hit_frame_width))
+    for yaw in (0.0, 1.0, 2.5, 4.0):
+        pose = world_from_cam_planar(PlanarPose(1.5, 1.2, yaw))
+        depth = r.render_depth(pose)
+        np.testing.assert_array_equal(depth, r.render(pose).depth)
+        assert depth.dtype == np.float32 and (depth > 0).any()

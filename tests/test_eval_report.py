@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -413,3 +414,23 @@ def test_the_committed_summary_of_a_fixture_evaluation(report, tmp_path):
         assert "![curve](figures/curve.png)" in md and (folder / "figures" / "curve.png").is_file()
         assert "trajectories-oracle-test-00.png`: in the full report, not committed" in md
     assert sorted(p.name for p in (dest / "cached" / "figures").iterdir()) == ["curve-paper.png", "curve.png"]
+
+
+def test_the_oracle_ceiling_is_a_line_and_a_column_never_a_method_row(report):
+    """The oracle (eval/oracle.py) is given the true pose: the report shows it as the ceiling, not as a method."""
+    from eval.report_tables import CEILING_COLUMN
+
+    md = (report / "report.md").read_text()
+    assert "Oracle ceiling (not a method):" in md and CEILING_COLUMN in md
+    metrics = json.loads((report / "metrics.json").read_text())
+    ceiling = metrics["oracle_ceiling"]
+    scene = ceiling["scenes"]["oracle-test-00"]
+    assert scene["starts"] == 4 and scene["max_steps"] == 25 and scene["replay_disagreements"] == 0
+    assert ceiling["overall"]["accuracy"] == 100.0 * scene["reached"] / 4
+    assert not any("oracle" in r["method"].lower() or "oracle" in r["label"].lower() for r in metrics["overall"])
+    for t in metrics["tables"].values():
+        assert not any("oracle" in str(row[0]).lower() for row in t["rows"])
+    # Nothing the methods reached on these starts lies above it.
+    best = max(r["accuracy"] for r in metrics["per_scene"] if r["stream"] == "dense")
+    assert scene["accuracy"] >= best
+    assert (report / "oracle_ceiling.json").is_file()  # cached beside the report

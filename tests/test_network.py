@@ -165,3 +165,91 @@ def test_network_config_rejects_bad_sizes():
     with pytest.raises(ValueError):
         NetworkConfig(head=(64, 0))
     assert NetworkConfig(cnn_channels=[32, 64, 128, 128, 256, 256]).cnn_channels == (32, 64, 128, 128, 256, 256)
+
+
+# ------------------------------------------------------------------- the fast paths (issue 25)
+
+
+def plain_pointnet(pn: PointNet, points: torch.Tensor) -> torch.Tensor:
+    """The supplement's PointNet as the 1x1 convolutions compute it (the reference of the fast path)."""
+    return pn.mlp(points.transpose(1, 2)).amax(dim=2)
+
+
+def plain_cnn(cnn: MapCNN, x: torch.Tensor) -> torch.Tensor:
+    """Conv, GroupNorm, ReLU, then pool (the supplement's order; the module pools before the ReLU)."""
+    layers = list(cnn.conv)
+    for i in range(0, len(layers), 4):
+        x = torch.nn.functional.max_pool2d(torch.relu(layers[i + 1](layers[i](x))), 2)
+    return cnn.fc(x)
+
+
+def grads(module: torch.nn.Module, loss) -> list[torch.Tensor]:
+    module.zero_grad()
+    loss().backward()
+    return [p.grad.clone() for p in module.parameters()]
+
+
+def scene_like_points(b: int, p: int, seed: int = 0) -> torch.Tensor:
+    """Points as a scene's observations hold them: fixed x, y, z, U_wd, and a few hit / history values."""
+    g = torch.Generator().manual_seed(seed)
+    static = torch.rand(p, 4, generator=g) * 2 - 1
+    hit = (torch.rand(b, p, generator=g) < 0.1).float()
+    hist = torch.randint(0, 6, (b, p), generator=g).float() / 5 * (torch.rand(b, p, generator=g) < 0.2)
+    return torch.cat([static.expand(b, p, 4), hit[..., None], hist[..., None]], dim=-1).contiguous()
+
+
+def test_pointnet_computes_each_distinct_point_once_with_the_plain_outputs_and_gradients():
+    torch.manual_seed(0)
+    pn = PointNet(6, (64, 128, 64))
+    pts = scene_like_points(32, 128)
+    from policy.agent.network import unique_rows
+
+    distinct, inverse = unique_rows(pts.reshape(-1, 6))
+    assert len(distinct) < 0.5 * 32 * 128  # the fast path is taken
+    torch.testing.assert_close(distinct[inverse], pts.reshape(-1, 6), rtol=0, atol=0)
+    torch.testing.assert_close(pn(pts), plain_pointnet(pn, pts), rtol=1e-5, atol=1e-6)
+    for a, b in zip(grads(pn, lambda: (pn(pts) ** 2).sum()), grads(pn, lambda: (plain_pointnet(pn, pts) ** 2).sum())):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    rand = torch.randn(4, 100, 6)  # nothing repeats: the plain path
+    assert unique_rows(rand.reshape(-1, 6)) is None
+    torch.testing.assert_close(pn(rand), plain_pointnet(pn, rand), rtol=1e-5, atol=1e-6)
+
+
+def test_a_key_collision_never_gives_a_wrong_row(monkeypatch):
+    import policy.agent.network as N
+
+    monkeypatch.setattr(N, "_projection", lambda c, device: torch.zeros(c, dtype=torch.float64))  # every key equal
+    x = torch.randn(50, 6)
+    x[25:] = x[:25]
+    assert N.unique_rows(x) is None
+    pn = PointNet(6, (8, 8))
+    torch.testing.assert_close(pn(x[None]), plain_pointnet(pn, x[None]))
+
+
+def test_the_map_cnn_pools_before_the_relu_with_the_same_values_and_gradients():
+    torch.manual_seed(0)
+    cnn = MapCNN(64, (8, 16, 32, 32, 64, 64), 64, 8)
+    x = (torch.randint(0, 256, (6, 3, 64, 64)).float() - 1) / 254
+    x[:, :, :20] = -1.0  # off the traversable area: flat regions, where the pooling sees ties
+    torch.testing.assert_close(cnn(x), plain_cnn(cnn, x), rtol=0, atol=0)
+    for a, b in zip(grads(cnn, lambda: (cnn(x) ** 2).sum()), grads(cnn, lambda: (plain_cnn(cnn, x) ** 2).sum())):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # The parameter names are the conv-norm-ReLU-pool order's, so earlier checkpoints load.
+    assert [k for k in cnn.state_dict() if k.startswith("conv.")][:4] == ["conv.0.weight", "conv.0.bias",
+                                                                          "conv.1.weight", "conv.1.bias"]
+    assert "conv.4.weight" in cnn.state_dict()
+
+
+def test_repeated_maps_are_computed_once_with_the_plain_features_and_gradients():
+    torch.manual_seed(0)
+    cnn = MapCNN(64, (8, 16, 32, 32, 64, 64), 64, 8)
+    maps = (torch.randint(0, 256, (3, 3, 64, 64)).float() - 1) / 254
+    x = maps[torch.tensor([0, 1, 0, 2, 1, 0])]
+    torch.testing.assert_close(cnn.forward_distinct(x), cnn(x), rtol=1e-5, atol=1e-6)
+    # Up to float rounding: a repeated map's gradient is summed before the convolutions, not after them. (The
+    # biases of the convolutions before a GroupNorm have a zero gradient, numerically a rounding noise: the
+    # tolerance is relative to the largest gradient.)
+    fast, plain = grads(cnn, lambda: (cnn.forward_distinct(x) ** 2).sum()), grads(cnn, lambda: (cnn(x) ** 2).sum())
+    scale = max(float(b.abs().max()) for b in plain)
+    for a, b in zip(fast, plain):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4 * scale)

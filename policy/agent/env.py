@@ -348,7 +348,7 @@ class Perception:
     cu_cm: float
     points_cam: np.ndarray  # (M, 3) camera-frame points for the world-driven hits
     stop: bool  # the stop rule's verdict on hypothesis 0 (EnvConfig.stop_rule)
-    color: np.ndarray | None = None  # the frame's colour (live: full size; cached: the small hit frame)
+    color: np.ndarray | None = None  # the frame's colour (live mode; the cached mode renders depth only)
     lattice_index: tuple[int, int] | None = None
     stop_check_ms: float = 0.0  # live: what the stop rule's extra evidence cost (> 0 only for a stop candidate)
 
@@ -394,9 +394,9 @@ def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose) -> Per
         cu_deg = cu_cm = CU_MAX
     stop = bool(hyps) and lattice_stop(lattice, node, heading, config)
     small = hit_intrinsics(data.intr, config.observation.hit_frame_width)
-    frame = fast_renderer(str(data.root), small).render(true_pose)
-    pts = frame_points(frame.depth, small, config.observation.hit_frame_width)
-    return Perception(hyps, cu_deg, cu_cm, pts, stop, frame.color, (int(node), int(heading)))
+    depth = fast_renderer(str(data.root), small).render_depth(true_pose)  # the hits need no colour
+    pts = frame_points(depth, small, config.observation.hit_frame_width)
+    return Perception(hyps, cu_deg, cu_cm, pts, stop, None, (int(node), int(heading)))
 
 
 def lattice_stop(lattice, node: int, heading: int, config: EnvConfig) -> bool:

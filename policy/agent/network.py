@@ -15,6 +15,20 @@ the log-probabilities between the two (``shared/reference/toolchain.md``).
 The map arrives as uint8 (``policy.agent.observations.encode_map``) and is decoded
 here, so the policy must be built with ``normalize_images=False``
 (``policy_kwargs`` does that).
+
+Cost (the PPO update runs 4 epochs of 256-sample minibatches through this
+network for every 1024 environment steps): a batch holds many equal inputs,
+and both branches compute each distinct input once (``unique_rows``), then
+copy the result to every place it came from. The point cloud of a scene is a
+fixed set of points whose two dynamic channels (hit now, hit fraction of the
+last N_f frames) take a few values, and most points are not hit, so a
+256-sample minibatch of 256 points on one scene holds ~65 k point rows of which
+typically a few thousand differ; maps repeat whenever the estimate stays in a
+map cell (turns in place). The shared MLP runs as matrix products on the
+(rows, channels) layout (the same weights as the 1x1 convolutions, which stay
+the modules, so checkpoints load as before). The outputs are those of the
+plain network up to float rounding, and so are the gradients (a copied row's
+gradient is the sum of its copies', which autograd adds up).
 """
 
 from __future__ import annotations
@@ -25,6 +39,7 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
+from torch.nn import functional as F
 
 from policy.agent.observations import CU_KEY, CU_MAX, MAP_KEY, MOTION_KEY, POINTS_KEY, VALID_KEY
 
@@ -51,6 +66,55 @@ class NetworkConfig:
             raise ValueError("NetworkConfig: map_features and norm_groups must be >= 1, cu_features >= 0")
 
 
+# Deduplicate only when it saves at least this fraction of the rows (the hash and the gather cost a little).
+DEDUP_MIN_SAVING = 0.25
+
+
+def unique_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """(distinct rows, inverse) of the (N, C) float tensor ``x`` with ``distinct[inverse] == x``; None when that
+    would save less than ``DEDUP_MIN_SAVING`` of the rows.
+
+    Rows are keyed by a random projection in float64 (fixed generator: the same rows get the same keys in
+    every call), which sorts much faster than ``torch.unique(dim=0)``; the keys are only a proposal: the
+    result is checked row for row against ``x``, and a collision (two different rows with one key) means no
+    deduplication, never a wrong row.
+    """
+    n, c = x.shape
+    if n < 2:
+        return None
+    weights = _projection(c, x.device)
+    keys = x.detach().to(torch.float64) @ weights
+    distinct_keys, inverse = torch.unique(keys, return_inverse=True)
+    m = len(distinct_keys)
+    if m > (1.0 - DEDUP_MIN_SAVING) * n:
+        return None
+    first = torch.empty(m, dtype=torch.long, device=x.device).scatter_(0, inverse, torch.arange(n, device=x.device))
+    distinct = x[first]
+    if not torch.equal(distinct.detach()[inverse], x.detach()):
+        return None
+    return distinct, inverse
+
+
+_PROJECTIONS: dict[tuple[int, str], torch.Tensor] = {}
+
+
+def _projection(c: int, device) -> torch.Tensor:
+    key = (c, str(device))
+    if key not in _PROJECTIONS:
+        g = torch.Generator().manual_seed(0x5EED)
+        _PROJECTIONS[key] = (torch.rand(c, generator=g, dtype=torch.float64) + 0.5).to(device)
+    return _PROJECTIONS[key]
+
+
+def per_distinct_row(fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` for a row-wise ``fn`` on an (N, ...) tensor, computed once per distinct row of ``x``."""
+    u = unique_rows(x.reshape(len(x), -1))
+    if u is None:
+        return fn(x)
+    distinct, inverse = u
+    return fn(distinct.reshape(-1, *x.shape[1:]))[inverse]
+
+
 def decode_map_tensor(x: torch.Tensor) -> torch.Tensor:
     """Raw uint8 map values as floats -> -1 off the traversable area, else [0, 1]."""
     return torch.where(x < 0.5, torch.full_like(x, -1.0), (x - 1.0) / 254.0)
@@ -62,8 +126,11 @@ class MapCNN(nn.Module):
         layers: list[nn.Module] = []
         cin = 3
         for c in channels:
-            layers += [nn.Conv2d(cin, c, 3, padding=1), nn.GroupNorm(min(groups, c), c), nn.ReLU(),
-                       nn.MaxPool2d(2)]
+            # ReLU after the pooling: the same values and gradients (ReLU is monotone, so max and ReLU commute,
+            # and the pooling routes each gradient to the same element), on a quarter of the elements.
+            # The parameter names (conv.0, conv.1, conv.4, ...) are those of the conv-norm-ReLU-pool order.
+            layers += [nn.Conv2d(cin, c, 3, padding=1), nn.GroupNorm(min(groups, c), c), nn.MaxPool2d(2),
+                       nn.ReLU(inplace=True)]
             cin = c
         side = map_size // 2 ** len(channels)
         if side < 1:
@@ -73,6 +140,11 @@ class MapCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.conv(x))
+
+    def forward_distinct(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward``, computed once per distinct map of the batch (GroupNorm is per sample, so the batch's
+        other maps do not change a map's features)."""
+        return per_distinct_row(self.forward, x)
 
 
 class PointNet(nn.Module):
@@ -87,7 +159,18 @@ class PointNet(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """(B, P, C) -> (B, mlp[-1]), max over the points."""
-        return self.mlp(points.transpose(1, 2)).amax(dim=2)
+        b, p, c = points.shape
+        rows = per_distinct_row(self.shared_mlp, points.reshape(b * p, c))
+        return rows.reshape(b, p, -1).amax(dim=1)
+
+    def shared_mlp(self, rows: torch.Tensor) -> torch.Tensor:
+        """(N, C) -> (N, mlp[-1]): the shared MLP on point rows (the 1x1 convolutions as matrix products)."""
+        for layer in self.mlp:
+            if isinstance(layer, nn.Conv1d):
+                rows = F.linear(rows, layer.weight[:, :, 0], layer.bias)
+            else:
+                rows = layer(rows)
+        return rows
 
 
 class ACLFeatures(BaseFeaturesExtractor):
@@ -113,7 +196,7 @@ class ACLFeatures(BaseFeaturesExtractor):
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         parts = []
         if self.cnn is not None:
-            parts.append(self.cnn(decode_map_tensor(obs[MAP_KEY].float())))
+            parts.append(self.cnn.forward_distinct(decode_map_tensor(obs[MAP_KEY].float())))
         if self.pointnet is not None:
             parts.append(self.pointnet(obs[POINTS_KEY].float()))
         scalars = [obs[CU_KEY].float() / CU_MAX, obs[VALID_KEY].float()]

@@ -49,6 +49,7 @@ MOTION_KEY = "last_motion"  # with ObservationConfig.motion_feedback: the last a
 N_ACTIONS = len(ACTION_NAMES)
 CU_MAX = 100.0  # the camera uncertainty of a failed ICP or a missing estimate (deg, cm)
 MAX_SUBSAMPLES = 8  # per axis, when averaging U_cd into one map cell
+ANCHOR_CACHE_BYTES = 32 * 2 ** 20  # per scene: distance maps of the map cells estimates fell in (1024 at 64 x 64)
 
 
 @dataclass(frozen=True)
@@ -244,6 +245,71 @@ def point_hits(scene_points: np.ndarray, world_points: np.ndarray, radius: float
     return hits
 
 
+class PointHitter:
+    """``point_hits`` against one fixed set of scene points, with their k-d tree built once.
+
+    ``point_hits`` builds a tree over each frame's points (thousands) every step; this one queries the frame
+    points against the scene points' tree (hundreds, built once) for their ``k`` nearest scene points within
+    ``radius``. That finds every hit: the scene points within ``radius`` of one frame point lie within
+    ``2 radius`` of each other, so there are at most ``k`` = the most scene points any scene point has within
+    ``2 radius`` (itself included). The same distances are compared with the same strict ``< radius``, so
+    the result is ``point_hits``'s exactly (tests/test_env.py).
+
+    Most frame points are far from every scene point, so a frame point is first looked up in a voxel grid
+    (voxels of ``radius`` / 2) that marks every voxel whose centre lies within ``radius`` plus the voxel's
+    half-diagonal of a scene point: a point of an unmarked voxel is farther than ``radius`` from them all, so
+    only the points of marked voxels are queried (a conservative filter: it never drops a hit).
+    """
+
+    def __init__(self, scene_points: np.ndarray, radius: float):
+        self.points = np.asarray(scene_points, np.float64).reshape(-1, 3)
+        self.radius = float(radius)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+        counts = self.tree.query_ball_point(self.points, 2.0 * self.radius, return_length=True) if len(self.points) else [1]
+        self.k = int(max(1, np.max(counts)))
+        self._grid(self.radius / 2.0)
+
+    def _grid(self, voxel: float) -> None:
+        reach = self.radius + voxel * math.sqrt(3.0) / 2.0
+        pad = int(math.ceil(reach / voxel)) + 1
+        lo = (self.points.min(axis=0) if len(self.points) else np.zeros(3)) - pad * voxel
+        hi = (self.points.max(axis=0) if len(self.points) else np.zeros(3)) + pad * voxel
+        self.voxel, self.lo = voxel, lo
+        self.shape = tuple(int(v) for v in np.ceil((hi - lo) / voxel).astype(np.int64) + 1)
+        self.near = np.zeros(self.shape, bool)
+        if not len(self.points):
+            return
+        base = np.floor((self.points - lo) / voxel).astype(np.int64)  # (P, 3) voxel of each scene point
+        r = np.arange(-pad, pad + 1)
+        offsets = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)  # (O, 3)
+        cells = base[:, None, :] + offsets[None]  # (P, O, 3)
+        centres = lo + (cells + 0.5) * voxel
+        close = np.linalg.norm(centres - self.points[:, None, :], axis=-1) <= reach
+        c = cells[close]
+        inside = np.all((c >= 0) & (c < np.array(self.shape)), axis=1)
+        c = c[inside]
+        self.near[c[:, 0], c[:, 1], c[:, 2]] = True
+
+    def candidates(self, world_points: np.ndarray) -> np.ndarray:
+        """(M,) bool: the frame points that may lie within ``radius`` of a scene point (the voxel filter)."""
+        v = np.floor((world_points - self.lo) / self.voxel).astype(np.int64)
+        ok = np.all((v >= 0) & (v < np.array(self.shape)), axis=1)
+        out = np.zeros(len(world_points), bool)
+        out[ok] = self.near[v[ok, 0], v[ok, 1], v[ok, 2]]
+        return out
+
+    def __call__(self, world_points: np.ndarray) -> np.ndarray:
+        hits = np.zeros(len(self.points), bool)
+        if not len(world_points) or not len(self.points):
+            return hits
+        near = world_points[self.candidates(world_points)]
+        if not len(near):
+            return hits
+        dist, idx = self.tree.query(near, k=self.k, distance_upper_bound=self.radius)
+        hits[idx[dist < self.radius]] = True
+        return hits
+
+
 # ----------------------------------------------------------------------- observer
 
 
@@ -258,6 +324,9 @@ class SceneMaps:
         self.u_cd = resample_camera_driven(np.asarray(u_cd, np.float32), tmap, self.window)
         self.traversable = self.u_cd >= 0
         self.centres = self.window.cell_centres()
+        self._cx, self._cy = self.centres[..., 0].copy(), self.centres[..., 1].copy()
+        self._hitters: dict[float, PointHitter] = {}
+        self._anchor_maps: dict[tuple[int, int], np.ndarray] = {}
         z = self.xyz[:, 2]
         zlo, zhi = float(z.min()), float(z.max())
         zn = np.zeros_like(z) if zhi - zlo < 1e-6 else (z - zlo) / (zhi - zlo) * 2 - 1
@@ -271,11 +340,31 @@ class SceneMaps:
         if not positions:
             return np.ones(self.u_cd.shape, np.float32)
         rc = self.window.world_to_cell(np.array(positions))
-        anchors = self.centres[rc[:, 0], rc[:, 1]]  # the discretised positions
-        d = np.full(self.u_cd.shape, np.inf)
-        for a in anchors:
-            d = np.minimum(d, np.hypot(self.centres[..., 0] - a[0], self.centres[..., 1] - a[1]))
+        # The minimum over the anchors' distance maps (exact, so their order does not matter); each anchor
+        # cell's map is computed once and kept, since an episode's estimates revisit few cells.
+        d = self._anchor_distance(int(rc[0, 0]), int(rc[0, 1]))
+        for r, c in rc[1:]:
+            d = np.minimum(d, self._anchor_distance(int(r), int(c)))
         return np.clip(d / self.window.side_m, 0.0, 1.0).astype(np.float32)
+
+    def _anchor_distance(self, r: int, c: int) -> np.ndarray:
+        """(S, S) metres from every cell centre to the centre of cell (r, c) (read-only, cached)."""
+        key = (r, c)
+        d = self._anchor_maps.get(key)
+        if d is None:
+            if len(self._anchor_maps) >= max(1, ANCHOR_CACHE_BYTES // (8 * self._cx.size)):
+                self._anchor_maps.pop(next(iter(self._anchor_maps)))  # the oldest entry
+            a = self.centres[r, c]
+            d = np.hypot(self._cx - a[0], self._cy - a[1])
+            d.flags.writeable = False
+            self._anchor_maps[key] = d
+        return d
+
+    def hitter(self, radius: float) -> "PointHitter":
+        """The scene points' ``PointHitter`` at ``radius`` (built on first use)."""
+        if radius not in self._hitters:
+            self._hitters[radius] = PointHitter(self.xyz, radius)
+        return self._hitters[radius]
 
 
 class Observer:
@@ -317,7 +406,7 @@ class Observer:
         if has and points_cam is not None and len(points_cam):
             est = np.asarray(estimate_world_from_cam)
             world = points_cam @ est[:3, :3].T + est[:3, 3]
-            hits = point_hits(m.xyz, world, cfg.hit_radius_m)
+            hits = m.hitter(cfg.hit_radius_m)(world)  # = point_hits(m.xyz, world, cfg.hit_radius_m)
         else:
             hits = np.zeros(len(m.xyz), bool)
         if cfg.use_world_map:

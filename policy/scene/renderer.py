@@ -114,7 +114,7 @@ class MitsubaRenderer:
         self._dirs_cam = mi.Vector3f(flat[:, 0], flat[:, 1], flat[:, 2])
         self._z_of_unit_ray = z.astype(np.float32)
 
-    def render(self, world_from_cam: np.ndarray) -> RenderedFrame:
+    def _rays(self, world_from_cam: np.ndarray):
         mi, dr = self.mi, self.dr
         pose = check_rigid(world_from_cam, "world_from_cam")
         r = [dr.opaque(mi.Float, float(v)) for v in pose[:3, :3].ravel()]
@@ -123,9 +123,25 @@ class MitsubaRenderer:
         world_dir = mi.Vector3f(r[0] * d.x + r[1] * d.y + r[2] * d.z,
                                 r[3] * d.x + r[4] * d.y + r[5] * d.z,
                                 r[6] * d.x + r[7] * d.y + r[8] * d.z)
-        origin = mi.Point3f(t[0], t[1], t[2])
+        return mi.Ray3f(mi.Point3f(t[0], t[1], t[2]), world_dir)
+
+    def render_depth(self, world_from_cam: np.ndarray) -> np.ndarray:
+        """The depth of ``render(world_from_cam)`` alone, (H, W) float32, the same values: no colour is
+        interpolated (about half the cost of a small frame, which the cached environment renders every step)."""
+        mi, dr = self.mi, self.dr
+        si = self.scene.ray_intersect(self._rays(world_from_cam), ray_flags=mi.RayFlags.Minimal, coherent=True)
+        hit_t = dr.select(si.is_valid(), si.t, 0.0)
+        dr.eval(hit_t)
+        s2, h, w = self.supersample ** 2, self.intr.height, self.intr.width
+        c = _centre_sample(self.supersample)
+        depth = np.asarray(hit_t).reshape(s2, h, w)[c] * self._z_of_unit_ray.reshape(s2, h, w)[c]
+        depth[depth > self.max_depth] = 0.0
+        return depth.astype(np.float32)
+
+    def render(self, world_from_cam: np.ndarray) -> RenderedFrame:
+        mi, dr = self.mi, self.dr
         # Primary rays are coherent; only the fields used below are computed.
-        si = self.scene.ray_intersect(mi.Ray3f(origin, world_dir), ray_flags=mi.RayFlags.Minimal | mi.RayFlags.UV,
+        si = self.scene.ray_intersect(self._rays(world_from_cam), ray_flags=mi.RayFlags.Minimal | mi.RayFlags.UV,
                                       coherent=True)
         valid = si.is_valid()
         color = dr.select(valid, si.shape.eval_attribute_3("vertex_color", si, valid), 0.0)
