@@ -59,6 +59,9 @@ class SceneParams:
     corridor_width_max_m: float = 1.5
     window_probability: float = 0.5  # per exterior wall of a room: a window (a daylight area light)
     textureless_wall_fraction: float = 0.7  # fraction of wall area in plain paint
+    # Painted surfaces are not one flat colour: a slow +-3 % shade over about a metre (pipeline.materials
+    # Material.variation). Centimetre-scale features see none of it, so plain paint stays textureless.
+    paint_variation: float = 0.03
     repetition: float = 0.5  # 0..1: how often furniture comes in identical rows/grids
     similar_rooms_probability: float = 0.3  # two rooms share the same furniture set
     clutter: float = 0.5  # 0..1: density of small objects
@@ -451,6 +454,7 @@ def validate(recipe: Recipe, where: Path | str) -> Recipe:
     for key in ("small_exit_probability", "window_probability", "textureless_wall_fraction", "repetition",
                 "similar_rooms_probability", "clutter"):
         need(0.0 <= getattr(s, key) <= 1.0, f"scene.{key}", "must lie in [0, 1]")
+    need(0.0 <= s.paint_variation <= 0.2, "scene.paint_variation", "must lie in [0, 0.2]")
     need(s.max_attempts >= 1, "scene.max_attempts", "must be >= 1")
     for key in ("area_mean_train_m2", "area_mean_test_m2"):
         need(s.area_min_m2 <= getattr(s, key) <= s.area_max_m2, f"scene.{key}", "must lie in [area_min_m2, area_max_m2]")

@@ -86,7 +86,8 @@ def stages_reading(stages: Sequence[str]) -> set[str]:
 # every later stage it has) on the next `make dataset`, in place. Scenes whose
 # manifest predates this record count as version 1.
 STAGE_VERSIONS: dict[str, int] = {
-    "scene": 3,  # 2: curved, bevelled furniture at natural angles; 3: L/open-plan rooms, corridors, room_footprints
+    "scene": 4,  # 2: curved, bevelled furniture at natural angles; 3: L/open-plan rooms, corridors, room_footprints;
+    # 4: painted surfaces vary slowly in shade (scene.paint_variation)
     "scan": 3,  # 2: every room entered, per-room records; 3: rooms read from scene.yaml's room_footprints
     "render": 1,
     "shade": 1,

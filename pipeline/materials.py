@@ -34,12 +34,18 @@ class Material:
     accent_rgb: tuple[float, float, float] = (0.0, 0.0, 0.0)
     scale_m: float = 0.2
     pattern_seed: int = 0  # fixes the pattern (poster shapes, tile shades): equal seeds look identical
+    # Paint only: relative amplitude of a slow shade variation over about scale_m (rolled paint, touch-ups),
+    # a function of the world position so it runs on across panels without seams. Far too slow for the
+    # relocaliser's centimetre-scale features: a painted wall stays textureless to them.
+    variation: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in TEXTURED_KINDS | PLAIN_KINDS:
             raise ValueError(f"material {self.name!r}: unknown kind {self.kind!r}")
         if not self.scale_m > 0:
             raise ValueError(f"material {self.name!r}: scale_m must be positive, got {self.scale_m}")
+        if not 0.0 <= self.variation <= 0.2 or (self.variation and self.kind != "paint"):
+            raise ValueError(f"material {self.name!r}: variation must lie in [0, 0.2], and only paint varies")
 
     @property
     def textured(self) -> bool:
@@ -70,6 +76,23 @@ def value_noise(u: np.ndarray, v: np.ndarray, seed: int) -> np.ndarray:
     a, b = _hash01(iu, iv, seed), _hash01(iu + 1, iv, seed)
     c, d = _hash01(iu, iv + 1, seed), _hash01(iu + 1, iv + 1, seed)
     return (a * (1 - su) + b * su) * (1 - sv) + (c * (1 - su) + d * su) * sv
+
+
+def value_noise3(p: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth value noise in [0, 1] of (N, 3) points with unit lattice spacing (trilinear, smoothstep)."""
+    i = np.floor(p)
+    f = p - i
+    s = f * f * (3 - 2 * f)
+    i = i.astype(np.int64)
+    out = np.zeros(len(p))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = ((s[:, 0] if dx else 1 - s[:, 0]) * (s[:, 1] if dy else 1 - s[:, 1])
+                     * (s[:, 2] if dz else 1 - s[:, 2]))
+                # the z lattice index folded into x (scenes span far fewer than 10^4 lattice cells)
+                out += w * _hash01(i[:, 0] + dx + 10007 * (i[:, 2] + dz), i[:, 1] + dy, seed)
+    return out
 
 
 def _mix(c0: tuple[float, float, float], c1: tuple[float, float, float], t: np.ndarray) -> np.ndarray:
@@ -172,14 +195,22 @@ _PATTERNS = {"wood": _wood, "fabric": _fabric, "tiles": _tiles, "rug": _rug, "le
              "books": _books, "poster": _poster}
 
 
-def evaluate(material: Material, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """sRGB albedo (N, 3) float64 in [0, 1] of ``material`` at surface coordinates (N,) u, v (metres)."""
+def evaluate(material: Material, u: np.ndarray, v: np.ndarray, xyz: np.ndarray | None = None) -> np.ndarray:
+    """sRGB albedo (N, 3) float64 in [0, 1] of ``material`` at surface coordinates (N,) u, v (metres);
+    ``xyz`` (N, 3) world positions, which a varying paint needs."""
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     if u.shape != v.shape or u.ndim != 1:
         raise ValueError(f"u and v must be equal-length 1-D arrays, got {u.shape} and {v.shape}")
     if material.kind in PLAIN_KINDS:
-        return np.tile(np.asarray(material.base_rgb, dtype=np.float64), (len(u), 1))
+        rgb = np.tile(np.asarray(material.base_rgb, dtype=np.float64), (len(u), 1))
+        if material.variation:
+            if xyz is None or np.shape(xyz) != (len(u), 3):
+                raise ValueError(f"material {material.name!r}: a varying paint needs (N, 3) world positions")
+            p = np.asarray(xyz, dtype=np.float64) / material.scale_m
+            shade = 0.65 * value_noise3(p, material.pattern_seed) + 0.35 * value_noise3(2.0 * p, material.pattern_seed + 1)
+            rgb = np.clip(rgb * (1.0 + material.variation * (2.0 * shade[:, None] - 1.0)), 0.0, 1.0)
+        return rgb
     return np.clip(_PATTERNS[material.kind](material, u, v), 0.0, 1.0)
 
 

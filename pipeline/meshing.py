@@ -81,7 +81,7 @@ def build_mesh(object_panels: dict[str, list[Panel | Patch]], materials: dict[st
             spacing = texture_spacing if m.textured else plain_spacing
             v, uv, f = p.mesh(spacing) if isinstance(p, Patch) else panel_grid(p, spacing)
             verts.append(v)
-            cols.append(to_uint8(evaluate(m, uv[:, 0], uv[:, 1])))
+            cols.append(to_uint8(evaluate(m, uv[:, 0], uv[:, 1], v)))
             faces.append(f + offset)
             f_obj.append(np.full(len(f), oi, np.int32))
             f_mat.append(np.full(len(f), mat_index[p.material], np.int32))

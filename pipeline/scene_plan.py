@@ -195,7 +195,7 @@ def plan_scene(params: SceneParams, area_m2: float, rng: np.random.Generator, se
     max_rooms = max(1, min(params.rooms_max, int(area_m2 // params.min_room_area_m2)))
     n_rooms = int(rng.integers(min(params.rooms_min, max_rooms), max_rooms + 1))
     floor = plan_floor(params, area_m2, n_rooms, rng)
-    lib = MaterialLibrary()
+    lib = MaterialLibrary(params.paint_variation)
     lib.add(Material("light-panel", "emitter", (1.0, 1.0, 1.0)))
     lib.add(Material(WINDOW_MATERIAL, "emitter", (0.85, 0.92, 1.0)))
     floor_mats = [lib.new(("wood", "tiles", "paint")[int(rng.choice(3, p=[0.5, 0.3, 0.2]))], rng) for _ in floor.rooms]

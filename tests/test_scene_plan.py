@@ -196,6 +196,25 @@ def test_materials_plain_constant_textured_varying_and_seeded():
         Material("x", "marble", (0.5, 0.5, 0.5))
 
 
+def test_paint_varies_slowly_and_seamlessly_by_world_position():
+    rng = np.random.Generator(np.random.PCG64(1))
+    xyz = rng.uniform(0, 4, (4000, 3))
+    m = Material("p", "paint", (0.8, 0.7, 0.6), scale_m=1.0, pattern_seed=3, variation=0.03)
+    u, v = rng.uniform(0, 2, 4000), rng.uniform(0, 2, 4000)
+    c = evaluate(m, u, v, xyz)
+    ratio = c / np.array([0.8, 0.7, 0.6])
+    assert ratio.min() >= 0.97 - 1e-12 and ratio.max() <= 1.03 + 1e-12 and np.ptp(ratio) > 0.02
+    # a function of the world position only: another panel's (u, v) at the same points gives the same colour
+    assert np.array_equal(c, evaluate(m, rng.uniform(0, 2, 4000), rng.uniform(0, 2, 4000), xyz))
+    # slow: 1 cm away, the shade moves by well under one 8-bit level (what centimetre-scale features see)
+    near = evaluate(m, u, v, xyz + np.array([0.01, 0.0, 0.0]))
+    assert np.abs(near - c).max() * 255 < 0.5
+    with pytest.raises(ValueError, match="world positions"):
+        evaluate(m, u, v)
+    with pytest.raises(ValueError, match="only paint varies"):
+        Material("w", "wood", (0.5, 0.4, 0.3), variation=0.03)
+
+
 def test_mesh_vertex_spacing_follows_material_detail(plans):
     plan = plans[0]
     mesh = build_mesh(plan.object_panels(), plan.materials, 0.05, 0.5)
@@ -211,7 +230,7 @@ def test_mesh_vertex_spacing_follows_material_detail(plans):
     assert edges[~textured].max() > 0.05  # plain surfaces really are coarser
 
 
-def test_textureless_walls_have_constant_vertex_colours(plans):
+def test_textureless_walls_have_nearly_constant_vertex_colours(plans):
     plan = plans[0]
     walls = {name: ps for name, ps in plan.object_panels().items() if name.endswith("-walls")}
     mesh = build_mesh(walls, plan.materials, 0.05, 0.5)
@@ -226,7 +245,8 @@ def test_textureless_walls_have_constant_vertex_colours(plans):
             assert spread > 10, name
             textured_area += area
         else:
-            assert spread == 0, name
+            # plain paint only drifts slowly in shade (scene.paint_variation): at most +-3 % of its colour
+            assert spread <= 2 * 0.03 * 255 + 1, name
             plain_area += area
     assert plain_area / (plain_area + textured_area) == pytest.approx(plan_statistics(plan)["textureless_wall_fraction"], abs=1e-3)
 

@@ -26,8 +26,10 @@ MOUNTS = ("wall", "free", "hung", "flat", "window")
 class MaterialLibrary:
     """The scene's materials by name; builders ask it for new random materials."""
 
-    def __init__(self) -> None:
+    def __init__(self, paint_variation: float = 0.0) -> None:
+        """``paint_variation``: the ``Material.variation`` of every new paint (``SceneParams.paint_variation``)."""
         self.materials: dict[str, Material] = {}
+        self.paint_variation = paint_variation
         self._counter = itertools.count()
 
     def add(self, material: Material) -> str:
@@ -41,7 +43,8 @@ class MaterialLibrary:
         name = f"{kind}-{next(self._counter):03d}"
         base, accent, scale = _palette(kind, rng)
         return self.add(Material(name, kind, base, accent, scale if scale_m is None else scale_m,
-                                 int(rng.integers(0, 2**31 - 1))))
+                                 int(rng.integers(0, 2**31 - 1)),
+                                 self.paint_variation if kind == "paint" else 0.0))
 
 
 def _rgb(rng: np.random.Generator, lo: tuple[float, float, float], hi: tuple[float, float, float]) -> tuple[float, float, float]:
