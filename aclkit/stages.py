@@ -143,3 +143,17 @@ def current_stages(scene_dir: Path) -> list[str]:
 def stage_marker(work: Path, stage: str) -> Path:
     """The hidden marker of a finished stage in a scene's partial folder (a rerun resumes after it)."""
     return work / f".stage-{stage}.done"
+
+
+def mark_finished(work: Path, stage: str) -> None:
+    """Mark ``stage`` finished in the partial folder ``work``, with the version of the stage that ran."""
+    stage_marker(work, stage).write_text(f"{STAGE_VERSIONS[stage]}\n")
+
+
+def marked_version(work: Path, stage: str) -> int | None:
+    """The version a finished stage's marker records; None without a marker; 1 for an empty (older) one."""
+    path = stage_marker(work, stage)
+    if not path.exists():
+        return None
+    text = path.read_text().strip()
+    return int(text) if text.isdigit() else 1

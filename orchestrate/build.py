@@ -34,8 +34,8 @@ from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import Recipe, SceneSpec
 from aclkit.scene_format import (SceneLayout, clear_build_failure, invalidate, partial_folder, verify_manifest,
                                  write_build_failure, write_manifest)
-from aclkit.stages import (SCENE_STAGES, check_stages, current_stages, recorded_stages, scene_manifest_record,
-                           stage_marker, stages_reading)
+from aclkit.stages import (SCENE_STAGES, STAGE_VERSIONS, check_stages, current_stages, mark_finished, marked_version,
+                           recorded_stages, scene_manifest_record, stage_marker, stages_reading)
 from pipeline import stages as pipeline_stages
 
 log = logging.getLogger("aclkit")
@@ -135,9 +135,11 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         invalidate(scene_dir)
         os.replace(scene_dir, work)
         for stage in done:
-            stage_marker(work, stage).touch()
+            mark_finished(work, stage)
     elif scene_dir.exists():
         shutil.rmtree(scene_dir)  # a damaged or incomplete scene: rebuild
+    if work.exists():
+        _forget_outdated_stages(work, spec.scene_id, [s for s in SCENE_STAGES if s in set(stages) | set(done)])
     if work.exists() and not stage_marker(work, stages[0]).exists():
         shutil.rmtree(work)  # the first stage never finished: start clean
     finished = [s for s in SCENE_STAGES if s in set(stages) | set(done)]
@@ -161,13 +163,27 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
                 shutil.rmtree(work)
             write_build_failure(scene_dir, stage, problem)  # a long unattended build must not hide it
             return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
-        stage_marker(work, stage).touch()
+        mark_finished(work, stage)
     for stage in finished:
         stage_marker(work, stage).unlink()
     _remove_temporaries(work, "a stage's killed writer")  # e.g. a renderer killed after its last frame
     write_manifest(work, scene_manifest_record(finished))
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
+
+
+def _forget_outdated_stages(work: Path, scene_id: str, stages: Sequence[str]) -> None:
+    """A partial folder left by older code resumes only from stages that are still current: the first stage
+    whose marker records another version (or none: the marker predates the record) and every later stage
+    run again, as they do in a complete scene (``aclkit.stages.current_stages``)."""
+    for i, stage in enumerate(stages):
+        version = marked_version(work, stage)
+        if version is not None and version != STAGE_VERSIONS[stage]:
+            log.info("%s: the interrupted build's stage %s was version %s, now %s: it and later stages run again",
+                     scene_id, stage, version, STAGE_VERSIONS[stage])
+            for later in stages[i:]:
+                stage_marker(work, later).unlink(missing_ok=True)
+            return
 
 
 @dataclass(frozen=True)

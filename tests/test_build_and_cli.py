@@ -303,3 +303,26 @@ def test_a_stage_added_to_a_scene_reruns_the_stages_it_has_that_read_it(tmp_path
     runs.clear()
     assert [r.status for r in build.build_dataset(recipe, out, stages=("scene",) + later)] == ["skipped"]
     assert runs == []
+
+
+def test_an_interrupted_build_resumes_only_from_current_stage_versions(tmp_path, monkeypatch):
+    """A partial folder left by older code (a stage version bumped since) must not resume from its outdated
+    stages: the first outdated marker and every later one are forgotten, and the markers record versions."""
+    from aclkit import stages as st
+    from orchestrate.build import _forget_outdated_stages
+
+    work = tmp_path / ".scene.partial"
+    work.mkdir()
+    order = ["scene", "scan", "render", "shade"]
+    for s in order[:3]:
+        st.mark_finished(work, s)
+    assert [st.marked_version(work, s) for s in order] == [st.STAGE_VERSIONS[s] for s in order[:3]] + [None]
+    _forget_outdated_stages(work, "x", order)  # all current: nothing forgotten
+    assert all(st.stage_marker(work, s).exists() for s in order[:3])
+    monkeypatch.setitem(st.STAGE_VERSIONS, "scan", st.STAGE_VERSIONS["scan"] + 1)
+    _forget_outdated_stages(work, "x", order)
+    assert st.stage_marker(work, "scene").exists()
+    assert not st.stage_marker(work, "scan").exists() and not st.stage_marker(work, "render").exists()
+    # A marker written before markers held a version (empty) counts as version 1.
+    st.stage_marker(work, "scan").write_text("")
+    assert st.marked_version(work, "scan") == 1
