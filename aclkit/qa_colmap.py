@@ -124,7 +124,7 @@ def extract_and_match(database: Path, stream_dir: Path, image_names: list[str], 
                               verification_options=verification, device=pycolmap.Device.cpu)
 
 
-def _pipeline_options(params: QAParams) -> pycolmap.IncrementalPipelineOptions:
+def pipeline_options(params: QAParams) -> pycolmap.IncrementalPipelineOptions:
     """Mapper/triangulator options: known intrinsics kept fixed, one thread, fixed seeds."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = 1
@@ -162,7 +162,7 @@ def triangulate_given(database: Path, stream_dir: Path, poses: dict[str, np.ndar
             pycolmap.Rigid3d(cam_from_world[:3, :4]))
     out.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(params.seed)
-    return pycolmap.triangulate_points(rec, database, stream_dir, out, options=_pipeline_options(params))
+    return pycolmap.triangulate_points(rec, database, stream_dir, out, options=pipeline_options(params))
 
 
 def depth_ratios(tri: pycolmap.Reconstruction, stream_dir: Path, intr: Intrinsics) -> np.ndarray:
@@ -200,7 +200,7 @@ def map_incrementally(database: Path, stream_dir: Path, out: Path,
     """Incremental SfM with unknown poses; (largest model by registered images or None, models)."""
     out.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(params.seed)
-    models = pycolmap.incremental_mapping(database, stream_dir, out, options=_pipeline_options(params))
+    models = pycolmap.incremental_mapping(database, stream_dir, out, options=pipeline_options(params))
     if not models:
         return None, 0
     # Ties go to the lower model index, so the choice is deterministic.

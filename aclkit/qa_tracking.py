@@ -60,7 +60,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from aclkit import fileio
 from aclkit.conventions import Intrinsics, invert_pose, rotation_error_deg
-from aclkit.qa_colmap import MIN_FRAMES, align_to_given, relative_errors
+from aclkit.qa_colmap import MIN_FRAMES, align_to_given, pipeline_options, relative_errors
 from aclkit.recipe import QAParams
 
 # Mapper settings of the tracking model (not recipe knobs: they trade time for nothing QA reports). A rig instant
@@ -281,19 +281,9 @@ def build_database(keyframe_db: Path, database: Path, image_root: Path, stream_d
 def map_tracking(database: Path, image_root: Path, out: Path,
                  params: QAParams) -> tuple[Optional[pycolmap.Reconstruction], int]:
     """Incremental mapping of keyframes and rig; (largest model by registered images or None, models)."""
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = 1
-    opts.random_seed = params.seed
-    opts.mapper.num_threads = 1
-    opts.mapper.random_seed = params.seed
-    opts.triangulation.random_seed = params.seed
+    opts = pipeline_options(params)  # one thread, fixed seeds, known intrinsics
     opts.extract_colors = False
-    for known in ("ba_refine_focal_length", "ba_refine_principal_point", "ba_refine_extra_params",
-                  "ba_refine_sensor_from_rig"):
-        setattr(opts, known, False)  # intrinsics and rig are known exactly
-    opts.mapper.abs_pose_refine_focal_length = False
-    opts.mapper.abs_pose_refine_extra_params = False
-    opts.mapper.init_min_tri_angle = params.init_min_tri_angle_deg
+    opts.ba_refine_sensor_from_rig = False  # the rig is known exactly too
     opts.mapper.abs_pose_min_num_inliers = ABS_POSE_MIN_NUM_INLIERS
     opts.ba_global_frames_ratio = opts.ba_global_points_ratio = BA_GLOBAL_RATIO
     opts.ba_global_max_num_iterations = BA_GLOBAL_MAX_ITERATIONS
