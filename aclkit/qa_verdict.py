@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from aclkit.depth_consistency import MIN_FRAME_SUPPORT
 from aclkit.qa_colmap import MIN_FRAMES
-from aclkit.qa_report import MIN_DEPTH_SAMPLES, QAReport, sfm_coverage
+from aclkit.qa_report import MIN_DEPTH_SAMPLES, MappingQA, QAReport, sfm_coverage
+from aclkit.qa_tracking import TrackingQA
+from aclkit.recipe import QAParams
 
 
 def _fmt_frames(names: list[str], limit: int = 5) -> str:
@@ -52,28 +54,39 @@ def judge_tracking(report: QAReport) -> list[str]:
             reasons.append("tracking stream: no similarity transform aligns the registered keyframes to their "
                            "given poses")
         return reasons
-    if t.ate_cm > q.max_ate_cm:
-        reasons.append(f"tracking stream: keyframe ATE {t.ate_cm:.1f} cm > {q.max_ate_cm} cm after Sim3 alignment")
-    far = [f.name for f in report.frames
-           if f.tracked_position_error_cm is not None and f.tracked_position_error_cm > q.max_frame_position_error_cm]
-    if far:
-        reasons.append(f"tracking stream: {len(far)} keyframe(s) with centre error > {q.max_frame_position_error_cm} "
-                       f"cm after alignment: {_fmt_frames(far)}")
-    turned = [f.name for f in report.frames
-              if f.tracked_rotation_error_deg is not None and f.tracked_rotation_error_deg > q.max_rotation_error_deg]
-    if turned:
-        reasons.append(f"tracking stream: {len(turned)} keyframe(s) with rotation error > {q.max_rotation_error_deg} "
-                       f"deg after alignment (median {t.median_rotation_error_deg:.1f} deg; camera axis "
-                       f"convention?): {_fmt_frames(turned)}")
-    if t.rpe_translation_cm is not None and t.rpe_translation_cm > q.max_rpe_translation_cm:
-        reasons.append(f"tracking stream: keyframe RPE translation {t.rpe_translation_cm:.1f} cm > "
-                       f"{q.max_rpe_translation_cm} cm")
-    if t.rpe_rotation_deg is not None and t.rpe_rotation_deg > q.max_rpe_rotation_deg:
-        reasons.append(f"tracking stream: keyframe RPE rotation {t.rpe_rotation_deg:.1f} deg > "
-                       f"{q.max_rpe_rotation_deg} deg")
+    reasons += _alignment_reasons(q, t, [(f.name, f.tracked_position_error_cm, f.tracked_rotation_error_deg)
+                                         for f in report.frames], "tracking stream: ", "keyframe")
     if t.scale_ratio is not None and abs(t.scale_ratio - 1.0) > q.max_scale_error:
         reasons.append(f"tracking stream: the given poses are {t.scale_ratio:.3f} x the scan path's metric scale "
                        f"(|ratio - 1| > {q.max_scale_error}): poses in other units?")
+    return reasons
+
+
+def _alignment_reasons(q: QAParams, aligned: MappingQA | TrackingQA,
+                       frame_errors: list[tuple[str, float | None, float | None]], prefix: str,
+                       frame: str) -> list[str]:
+    """The verdicts on a Sim3-aligned trajectory (the keyframe mapping's or the tracking stream's): its ATE,
+    each frame's (name, centre error, rotation error), its RPE. ``prefix`` and ``frame`` name the check and
+    what it aligned ("tracking stream: ", "keyframe")."""
+    metric = "keyframe " if frame == "keyframe" else ""
+    reasons = []
+    if aligned.ate_cm > q.max_ate_cm:
+        reasons.append(f"{prefix}{metric}ATE {aligned.ate_cm:.1f} cm > {q.max_ate_cm} cm after Sim3 alignment")
+    far = [n for n, cm, _ in frame_errors if cm is not None and cm > q.max_frame_position_error_cm]
+    if far:
+        reasons.append(f"{prefix}{len(far)} {frame}(s) with centre error > {q.max_frame_position_error_cm} cm after "
+                       f"alignment: {_fmt_frames(far)}")
+    turned = [n for n, _, deg in frame_errors if deg is not None and deg > q.max_rotation_error_deg]
+    if turned:
+        reasons.append(f"{prefix}{len(turned)} {frame}(s) with rotation error > {q.max_rotation_error_deg} deg after "
+                       f"alignment (median {aligned.median_rotation_error_deg:.1f} deg; camera axis convention?): "
+                       f"{_fmt_frames(turned)}")
+    if aligned.rpe_translation_cm is not None and aligned.rpe_translation_cm > q.max_rpe_translation_cm:
+        reasons.append(f"{prefix}{metric}RPE translation {aligned.rpe_translation_cm:.1f} cm > "
+                       f"{q.max_rpe_translation_cm} cm")
+    if aligned.rpe_rotation_deg is not None and aligned.rpe_rotation_deg > q.max_rpe_rotation_deg:
+        reasons.append(f"{prefix}{metric}RPE rotation {aligned.rpe_rotation_deg:.1f} deg > "
+                       f"{q.max_rpe_rotation_deg} deg")
     return reasons
 
 
@@ -133,23 +146,8 @@ def judge_sfm(report: QAReport) -> list[str]:
         if m.registered >= MIN_FRAMES:
             reasons.append("no similarity transform aligns the SfM camera centres to the given ones")
     else:
-        if m.ate_cm > q.max_ate_cm:
-            reasons.append(f"ATE {m.ate_cm:.1f} cm > {q.max_ate_cm} cm after Sim3 alignment")
-        far = [f.name for f in report.frames
-               if f.position_error_cm is not None and f.position_error_cm > q.max_frame_position_error_cm]
-        if far:
-            reasons.append(f"{len(far)} frame(s) with centre error > {q.max_frame_position_error_cm} cm after "
-                           f"alignment: {_fmt_frames(far)}")
-        turned = [f.name for f in report.frames
-                  if f.rotation_error_deg is not None and f.rotation_error_deg > q.max_rotation_error_deg]
-        if turned:
-            reasons.append(f"{len(turned)} frame(s) with rotation error > {q.max_rotation_error_deg} deg after "
-                           f"alignment (median {m.median_rotation_error_deg:.1f} deg; camera axis convention?): "
-                           f"{_fmt_frames(turned)}")
-        if m.rpe_translation_cm is not None and m.rpe_translation_cm > q.max_rpe_translation_cm:
-            reasons.append(f"RPE translation {m.rpe_translation_cm:.1f} cm > {q.max_rpe_translation_cm} cm")
-        if m.rpe_rotation_deg is not None and m.rpe_rotation_deg > q.max_rpe_rotation_deg:
-            reasons.append(f"RPE rotation {m.rpe_rotation_deg:.1f} deg > {q.max_rpe_rotation_deg} deg")
+        reasons += _alignment_reasons(q, m, [(f.name, f.position_error_cm, f.rotation_error_deg)
+                                             for f in report.frames], "", "frame")
     if k.weak_pairs:
         shown = ", ".join(f"{p.a}->{p.b} ({p.inliers})" for p in k.weak_pairs[:5])
         more = f" and {len(k.weak_pairs) - 5} more" if len(k.weak_pairs) > 5 else ""
