@@ -21,7 +21,6 @@ record the scene, its frame size and the machine's load.
 
 from __future__ import annotations
 
-import glob
 import os
 import time
 from pathlib import Path
@@ -29,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from aclkit.conventions import PlanarPose, world_from_cam_planar
-from aclkit.recipe import REPO_ROOT
+from orchestrate.benchrun import bench_scene, bench_scene_id
 
 N_LIVE_STEPS = 200
 N_CACHED_STEPS = 300
@@ -37,23 +36,9 @@ N_KEYFRAME_POSES = 40
 CANDIDATES = ["data/acl-synthetic/scenes/acl-synthetic-test-*", "data/acl-synthetic/scenes/acl-synthetic-train-*"]
 
 
-def scene_id(root: Path) -> str:
-    """The scene's id from its scene.yaml (a copied folder's name need not be it)."""
-    from aclkit import fileio
-
-    return str(fileio.read_yaml(root / "scene.yaml").get("scene_id", root.name))
-
-
 def pick_scene() -> Path:
-    if os.environ.get("ACL_BENCH_SCENE"):
-        return Path(os.environ["ACL_BENCH_SCENE"])
-    for pattern in CANDIDATES:
-        for s in sorted(glob.glob(str(REPO_ROOT / pattern))):
-            p = Path(s)
-            if (p / "uncertainty" / "lattice.npz").is_file() and (p / "relocaliser" / "model.npz").is_file():
-                return p
-    raise RuntimeError("no acl-synthetic scene with uncertainty outputs under data/acl-synthetic: build one "
-                       "(`make dataset RECIPE=acl-synthetic OUT=data/acl-synthetic`) or set ACL_BENCH_SCENE")
+    return bench_scene(CANDIDATES, ("uncertainty/lattice.npz", "relocaliser/model.npz"),
+                       "acl-synthetic scene")
 
 
 def _run(env, n_steps: int, seed: int) -> tuple[list[float], list[PlanarPose], list[float]]:
@@ -168,7 +153,8 @@ def run() -> dict:
         metrics[f"live_{k}_ms_median"] = {"value": ms(np.median(v)), "unit": "ms"}
     intr = live._data[0].intr
     return {"name": "env_step", "metrics": metrics,
-            "settings": {"scene": scene_id(scene), "scene_folder": scene.name, "frame": f"{intr.width}x{intr.height}", "live_steps": N_LIVE_STEPS,
+            "settings": {"scene": bench_scene_id(scene), "scene_folder": scene.name,
+                         "frame": f"{intr.width}x{intr.height}", "live_steps": N_LIVE_STEPS,
                          "cached_steps": N_CACHED_STEPS, "keyframe_poses": N_KEYFRAME_POSES,
                          "stop_rule": live.config.stop_rule, "map_size": live.config.observation.map_size,
                          "n_points": live.config.observation.n_points, "paper_size": "256 x 256 map, 16384 points",

@@ -33,9 +33,9 @@ import numpy as np
 from aclkit import fileio
 from aclkit.conventions import PlanarPose, pose_error, world_from_cam_planar
 from aclkit.recipe import REPO_ROOT
+from orchestrate.benchrun import bench_scene
 from aclkit.scene_format import SceneLayout, read_intrinsics, read_traversable_map
 
-DATASET = REPO_ROOT / "data" / "acl-synthetic"
 CANDIDATES = ("acl-synthetic-test-00", "acl-synthetic-train-00")
 NODES = 30  # lattice nodes sampled (x 12 headings)
 SEED = 11
@@ -43,14 +43,8 @@ CAPS = (6000, 3000, 2000, 1000)  # 6000: the reference relocaliser's setting
 
 
 def _scene() -> Path:
-    if os.environ.get("ACL_BENCH_SCENE"):
-        return Path(os.environ["ACL_BENCH_SCENE"])
-    for scene_id in CANDIDATES:
-        lay = SceneLayout(DATASET / "scenes" / scene_id)
-        if lay.relocaliser.is_file() and (lay.scene_model / "mesh.ply").is_file():
-            return lay.root
-    raise FileNotFoundError(f"{DATASET}: none of {CANDIDATES} has a relocaliser and a scene model "
-                            "(build acl-synthetic, or set ACL_BENCH_SCENE)")
+    return bench_scene([f"data/acl-synthetic/scenes/{c}" for c in CANDIDATES],
+                       ("relocaliser/model.npz", "model/mesh.ply"), "acl-synthetic scene")
 
 
 def _cpu(fn, *args):

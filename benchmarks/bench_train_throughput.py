@@ -22,7 +22,6 @@ little here (no learning is judged), but a scene's mesh size sets the cost of th
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 import shutil
@@ -34,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from aclkit.recipe import REPO_ROOT
+from orchestrate.benchrun import bench_scene, bench_scene_id
 
 BASELINE_COMMIT = "2ca1db5"
 CONFIG = "cpu-small"
@@ -90,23 +90,8 @@ print(json.dumps({"steps": int(done), "seconds": wall, "rollout_s": split.rollou
 
 
 def pick_scene() -> Path:
-    if os.environ.get("ACL_BENCH_SCENE"):
-        return Path(os.environ["ACL_BENCH_SCENE"])
-    for pattern in CANDIDATES:
-        for s in sorted(glob.glob(str(REPO_ROOT / pattern))):
-            p = Path(s)
-            if (p / "uncertainty" / "lattice.npz").is_file() and (p / "test_starts.txt").is_file():
-                return p
-    raise RuntimeError("no acl-synthetic train scene with uncertainty outputs under data/acl-synthetic: build one "
-                       "(`make dataset RECIPE=acl-synthetic OUT=data/acl-synthetic`) or set ACL_BENCH_SCENE")
-
-
-def scene_id(root: Path) -> str:
-    """The scene's id from its scene.yaml (a copied folder's name need not be it)."""
-    from aclkit import fileio
-
-    yaml = root / "scene.yaml"
-    return str(fileio.read_yaml(yaml).get("scene_id", root.name)) if yaml.is_file() else root.name
+    return bench_scene(CANDIDATES, ("uncertainty/lattice.npz", "test_starts.txt"),
+                       "acl-synthetic train scene")
 
 
 def baseline_tree(where: Path) -> Path:
@@ -165,7 +150,8 @@ def run() -> dict:
         "update_speedup": {"value": round(b["update_s"] / c["update_s"], 2), "unit": "x"},
     }
     return {"name": "train_throughput", "metrics": metrics,
-            "settings": {"scene": scene_id(scene), "scene_folder": str(scene), "config": CONFIG, "baseline_commit": BASELINE_COMMIT,
+            "settings": {"scene": bench_scene_id(scene), "scene_folder": str(scene), "config": CONFIG,
+                         "baseline_commit": BASELINE_COMMIT,
                          "timed_steps_per_run": STEPS, "rounds": ROUNDS, "runs": runs,
                          "load_average_start": [round(v, 2) for v in load_start],
                          "load_average_end": [round(v, 2) for v in os.getloadavg()],

@@ -15,6 +15,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import Sequence
 
 from aclkit import fileio
 from aclkit.recipe import REPO_ROOT
@@ -37,6 +38,25 @@ def load(name: str, bench_dir: Path = BENCH_DIR):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def bench_scene(patterns: Sequence[str], needs: Sequence[str], what: str) -> Path:
+    """The scene folder a benchmark measures: ``$ACL_BENCH_SCENE`` when set, else the first folder matching
+    ``patterns`` (globs under the repository, tried in order) that holds every file of ``needs``."""
+    if os.environ.get("ACL_BENCH_SCENE"):
+        return Path(os.environ["ACL_BENCH_SCENE"])
+    for pattern in patterns:
+        for found in sorted(REPO_ROOT.glob(pattern)):
+            if all((found / n).is_file() for n in needs):
+                return found
+    raise FileNotFoundError(f"no {what} with {', '.join(needs)} matches {', '.join(patterns)}: build one "
+                            "(`make dataset RECIPE=acl-synthetic`) or set ACL_BENCH_SCENE")
+
+
+def bench_scene_id(root: Path) -> str:
+    """The scene's id from its scene.yaml (a copied folder's name need not be it)."""
+    yaml = root / "scene.yaml"
+    return str(fileio.read_yaml(yaml).get("scene_id", root.name)) if yaml.is_file() else root.name
 
 
 def machine() -> dict:

@@ -24,3 +24,24 @@ def test_runs_benchmarks_by_file_and_writes_results(tmp_path, capsys):
 
 def test_the_repositorys_benchmarks_are_found():
     assert "format_io" in benchrun.available()
+
+
+def test_bench_scene_takes_the_first_folder_with_every_needed_file(tmp_path, monkeypatch):
+    import pytest
+
+    monkeypatch.setattr(benchrun, "REPO_ROOT", tmp_path)
+    monkeypatch.delenv("ACL_BENCH_SCENE", raising=False)
+    for name, files in (("test-00", ["a.npz"]), ("test-01", ["a.npz", "b/c.txt"]), ("train-00", ["a.npz", "b/c.txt"])):
+        for f in files:
+            (tmp_path / "scenes" / name / f).parent.mkdir(parents=True, exist_ok=True)
+            (tmp_path / "scenes" / name / f).write_text("x")
+    (tmp_path / "scenes" / "train-00" / "scene.yaml").write_text("scene_id: acl-synthetic-train-00\n")
+    needs = ("a.npz", "b/c.txt")
+    assert benchrun.bench_scene(["scenes/test-*", "scenes/train-*"], needs, "scene") == tmp_path / "scenes" / "test-01"
+    assert benchrun.bench_scene(["scenes/train-*", "scenes/test-*"], needs, "scene") == tmp_path / "scenes" / "train-00"
+    assert benchrun.bench_scene_id(tmp_path / "scenes" / "train-00") == "acl-synthetic-train-00"
+    assert benchrun.bench_scene_id(tmp_path / "scenes" / "test-01") == "test-01"  # no scene.yaml: its name
+    with pytest.raises(FileNotFoundError, match="b/c.txt.*ACL_BENCH_SCENE"):
+        benchrun.bench_scene(["scenes/test-00"], needs, "scene")
+    monkeypatch.setenv("ACL_BENCH_SCENE", str(tmp_path / "elsewhere"))
+    assert benchrun.bench_scene(["scenes/test-*"], needs, "scene") == tmp_path / "elsewhere"
