@@ -43,11 +43,12 @@ from aclkit.recipe import REPO_ROOT, SensorParams, load_recipe, scene_specs, to_
 from aclkit.scene_format import SceneLayout, read_stream
 from eval import realism
 from eval.realism import SCALARS, FrameStatistics, camera_up, frame_statistics, summarise
+from policy.relocaliser.forest import REDKITCHEN
 
 RECIPE = "acl-synthetic"
 SEED = 30  # issue 30: which scenes are drawn
 SCENES, FRAMES_PER_SCENE = 3, 4
-REAL = Path("/work/shared/data/7scenes-redkitchen")
+REAL = REDKITCHEN  # the shared real frames, ../shared beside the repository
 REAL_FRAMES, REAL_SHOWN = 48, 12
 WITHHELD = ((250, 299), (550, 599), (850, 899))  # reserved for independent evaluation: never read
 DOCS_DIR = REPO_ROOT / "docs" / "realism"

@@ -140,12 +140,11 @@ def test_summarise_pools_histograms_by_normal_count():
         summarise([])
 
 
-def test_the_benchmark_never_reads_the_withheld_real_frames():
+def test_the_benchmark_never_reads_the_withheld_real_frames(seven_scenes):
     spec = importlib.util.spec_from_file_location("bench_realism", REPO / "benchmarks" / "bench_realism.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    if not bench.REAL.is_dir():
-        pytest.skip(f"{bench.REAL} not present")
+    assert bench.REAL.resolve() == seven_scenes.resolve()
     names = bench.real_names()
     assert len(names) == bench.REAL_FRAMES == len(set(names))
     indices = [int(n.split("-")[1]) for n in names]

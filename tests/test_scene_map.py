@@ -6,7 +6,6 @@ import math
 import subprocess
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -27,7 +26,6 @@ from pipeline.meshing import build_mesh
 from pipeline.scene_folder import emitters_from_lights, write_mesh_map_preview
 from pipeline.traversable import _rasterise_band, clearance_by_rays, compute_map
 
-SEVEN_SCENES = Path("/work/shared/data/7scenes-redkitchen")
 MAP = MapParams(resolution_m=0.04, agent_radius_m=0.2)
 BAND_HEIGHTS = np.array([0.06, 0.3, 0.75, 1.2, 1.6, 1.99])  # inside [step_height, body_height]
 
@@ -276,14 +274,14 @@ def test_textured_obj_import_samples_texture(tmp_path):
     assert by_pos[(1, 1, 0)] == (0, 255, 0) and by_pos[(0, 1, 0)] == (255, 0, 0)
 
 
-def test_import_fused_7scenes_kitchen(tmp_path):
+def test_import_fused_7scenes_kitchen(tmp_path, seven_scenes):
     from pipeline.scan_fusion import fuse_7scenes
 
-    names = list_7scenes_frames(SEVEN_SCENES)[::12]
-    v, c, f = fuse_7scenes(SEVEN_SCENES, names, voxel_m=0.03)
+    names = list_7scenes_frames(seven_scenes)[::12]
+    v, c, f = fuse_7scenes(seven_scenes, names, voxel_m=0.03)
     src = tmp_path / "kitchen.ply"
     write_mesh_ply(src, v.astype(np.float32), f, c)
-    gravity = np.loadtxt(SEVEN_SCENES / "gravity-direction.txt")
+    gravity = np.loadtxt(seven_scenes / "gravity-direction.txt")
     params = MapParams(resolution_m=0.03, agent_radius_m=0.15, step_height_m=0.12, floor_tolerance_m=0.1,
                        floor_fill_radius_m=0.3)
     up = ",".join(repr(float(x)) for x in -gravity)
@@ -294,7 +292,7 @@ def test_import_fused_7scenes_kitchen(tmp_path):
     # The handheld camera was carried 0.5-2.2 m above the floor the importer found.
     rot = np.array(meta.statistics["rotation_to_z_up"])
     floor = meta.statistics["floor_z_input_frame_m"]
-    heights = [float((rot @ read_7scenes_frame(SEVEN_SCENES, n)[0].world_from_cam[:3, 3])[2] - floor) for n in names]
+    heights = [float((rot @ read_7scenes_frame(seven_scenes, n)[0].world_from_cam[:3, 3])[2] - floor) for n in names]
     assert 0.5 < min(heights) and max(heights) < 2.2
     tmap = read_traversable_map(layout.traversable_map)
     assert tmap.free.sum() > 0
