@@ -21,6 +21,9 @@ DATA ?= data/mini
 METHODS ?= all
 WORKERS ?=
 STOP_RULE ?= both
+MODE ?=
+STARTS ?=
+VERSUS_CACHED ?=
 RESULTS ?=
 SPARSE ?=
 SCENES ?=
@@ -39,7 +42,7 @@ help:
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
 	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
-	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=both|ambiguity|paper,ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n] [SPLIT=val|test] [RESULTS=results/<dataset>]  baselines + policies under each stop rule -> OUT/report.html (+ RESULTS/<mode>/<rule>/summary.json)"
+	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=both|ambiguity|paper,ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n] [STARTS=n] [SPLIT=val|test] [MODE=cached|live [VERSUS_CACHED=<cached OUT>]] [RESULTS=results/<dataset>]  baselines + policies under each stop rule -> OUT/report.html (+ RESULTS/<mode>/<rule>/summary.json)"
 	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
 	@echo "make train [CONFIG=cpu-small]                   PPO on the policy/configs/<CONFIG>.yaml run -> runs/<name>/ (resumes)"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
@@ -80,7 +83,7 @@ forest: install
 # OUT/report.html with both side by side; one rule (STOP_RULE=ambiguity) writes into OUT itself.
 # RESULTS=results/<dataset>: also the committed form, RESULTS/<mode>/<rule>/summary.json + report.md (eval/results_summary.py).
 eval: install
-	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES)) $(if $(SPLIT),--split $(SPLIT)) $(if $(RESULTS),--summary-out $(RESULTS))
+	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES)) $(if $(STARTS),--starts $(STARTS)) $(if $(SPLIT),--split $(SPLIT)) $(if $(MODE),--mode $(MODE)) $(if $(VERSUS_CACHED),--versus-cached $(VERSUS_CACHED)) $(if $(RESULTS),--summary-out $(RESULTS))
 
 # The zip bundles a copy of aclkit/, pipeline/, policy/ and the wheels the stages import
 # (blender_addon/build_addon.py says which and why); it installs offline.

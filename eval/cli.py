@@ -230,6 +230,9 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
                         "'ambiguity-motion' also asks the next frame to agree with the action; 'paper': U_cu alone); "
                         "a comma list, or 'both' (the default and 'paper'), runs each into OUT/<rule>/ and sets them "
                         "side by side in OUT/report.html")
+    s.add_argument("--versus-cached", default=None,
+                   help="with --mode live: the cached evaluation folder of the same starts (same --stop-rule); "
+                        "writes OUT[/<rule>]/live_vs_cached.json, the report's live-against-cached table")
     s.add_argument("--summary-out", default=None,
                    help="also write the committed results there: <dir>/<mode>/<rule>/summary.json and the "
                         "reports' Markdown (eval.results_summary), e.g. results/<dataset>")
@@ -257,6 +260,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"report: {paths['html']}")
             return _export(out, args.summary_out)
         rules = parse_stop_rules(args.stop_rule)
+        if args.versus_cached and args.mode != "live":
+            raise ValueError("--versus-cached compares a live run with a cached one: give --mode live")
         config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
                             ray_address=args.ray_address, max_starts=args.starts, split=args.split)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
@@ -267,6 +272,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         else:
             facts = evaluate(Path(args.data), args.methods, out, with_stop_rule(config, rules[0] if rules else None),
                              args.scenes, sparse, variants, frames=not args.no_frames)
+        if args.versus_cached:
+            compare_with_cached(out, Path(args.versus_cached), frames=not args.no_frames)
     except (FormatError, ValueError) as e:
         log.error("%s", e)
         return 2
@@ -275,6 +282,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
           f"{facts['wall_s']:.1f} s on {where}")
     print(f"report: {facts['report']['html']}")
     return _export(out, args.summary_out)
+
+
+def compare_with_cached(out: Path, cached: Path, frames: bool = True) -> list[Path]:
+    """For each stop rule of the live evaluation ``out``, its agreement with the cached evaluation ``cached`` of
+    that rule (``eval.mode_agreement``), then the reports again so that they show it."""
+    from eval.mode_agreement import write_agreement
+    from eval.report import rule_folders, write_report
+
+    live, base = rule_folders(out), rule_folders(cached)
+    missing = [rule for rule in live if rule not in base]
+    if missing:
+        raise FormatError(cached, f"no cached results of stop rule {', '.join(missing)} to compare the live run with")
+    written = [write_agreement(folder, base[rule]) for rule, folder in live.items()]
+    if len(live) > 1:
+        for folder in live.values():
+            write_report(folder, frames=frames)
+    write_report(out, frames=frames, rules=live if len(live) > 1 else None)
+    for path in written:
+        print(f"live against cached: {path}")
+    return written
 
 
 def _export(out: Path, summary_out: str | None) -> int:

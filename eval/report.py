@@ -42,6 +42,7 @@ from aclkit.fileio import FormatError
 from eval import methods as M
 from eval.oracle import ceiling_line, results_ceilings
 from eval.report_findings import cost_lines, diagnostics, gap_lines, missing_methods, settings_summary
+from eval.mode_agreement import agreement_table, read_agreement
 from eval.report_metrics import compute_metrics, rule_differences
 from eval.report_plots import Figure, curve_figure, frames_figure, stream_curve_figure, trajectory_figure
 from eval.report_results import Results, default_stop_rule, load_results
@@ -87,6 +88,10 @@ window.addEventListener('load', function () {
 });
 </script>"""
 
+AGREEMENT_NOTE = ("The same methods, starts and seeds in cached perception (poses snap to the pose lattice, "
+                  "perception is looked up) and live (each pose rendered, localised and registered); the difference "
+                  "is paired over those starts with a bootstrap 95% interval. 'agree': the interval holds 0, so the "
+                  "cached number of that method stands for the live one at this sample size.")
 TABLE_NOTE = ("Acc: the share of episodes whose final estimate is within the thresholds; 95% CI: its Wilson score "
               "interval over the episodes; #steps: the actions of the successful episodes, averaged (the paper's). "
               "Learned rows: the policy's most likely action first (the headline row, as the paper's test script "
@@ -249,6 +254,10 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
     blocks += [("h3", "Where we stand against the paper"), ("ul", gap)]
     if len(titles) > 2:
         blocks += [("h3", f"Table 3. {titles[2]}"), ("table", tables[titles[2]])] + [("fig", f) for f in sparse_fig]
+    agreement = read_agreement(Path(folders[primary]))
+    if agreement is not None:
+        blocks += [("h3", f"Live against cached perception (stop rule '{agreement['stop_rule']}')"),
+                   ("table", agreement_table(agreement)), ("caption", AGREEMENT_NOTE)]
 
     per_scene = scene_tables(metrics, start_distance={
         scene: read_start_distance(d) if d is not None and d.is_dir() else None for scene, d in
@@ -283,6 +292,8 @@ def write_report(out: Path, title: str = "Active camera localisation: evaluation
                                          "outcome_table": outcomes, "gap": gap, "notes": table_notes + warnings,
                                          "run": runs[primary], "protocol": settings,
                                          "oracle_ceiling": ceiling, **extra, **metrics})
+    if agreement is not None:
+        extra["live_vs_cached"] = agreement
     _write_metric_csvs(paths, by_metrics)
     return paths
 

@@ -6,6 +6,7 @@
     <dest>/<mode>/<stop rule>/summary.json   one per stop rule x perception mode (this schema)
     <dest>/<mode>/<stop rule>/report.md      that rule's report (+ figures/curve*.png)
     <dest>/<mode>/report.md                  the report with every rule side by side, when several ran
+    <dest>/live/<stop rule>/live_vs_cached.json   a live run's agreement with the cached one (eval.mode_agreement)
 
 ``make eval RESULTS=results/<dataset>`` (``aclkit eval --summary-out``) does this after the report. Only the
 accuracy curves travel with the Markdown; the per-scene pictures stay in the full report (their links in the
@@ -47,6 +48,7 @@ from aclkit.fileio import FormatError
 from aclkit.provenance import git_revision, utc_now
 from eval import methods as M
 from eval.episodes import Episode, paired_difference, summarise, wilson_interval
+from eval.mode_agreement import AGREEMENT_FILE, read_agreement
 from eval.report_metrics import dense_vs_sparse, learned_vs_best_baseline
 from eval.report_results import Results, headline_learned, is_sampled, label, load_results, method_order, paper_key
 
@@ -225,6 +227,10 @@ def export_results(out: Path, dest: Path) -> list[Path]:
         target = dest / str(summary["mode"]) / rule
         fileio.write_json(target / "summary.json", summary)
         written += [target / "summary.json"] + _copy_report(Path(folder), target)
+        agreement = read_agreement(Path(folder))
+        if agreement is not None:  # a live run's comparison with the cached run of the same starts
+            fileio.write_json(target / AGREEMENT_FILE, agreement)
+            written.append(target / AGREEMENT_FILE)
     if len(folders) > 1:
         if len(modes) != 1:
             raise FormatError(out, f"the stop rules' folders ran different perception modes ({sorted(modes)})")
