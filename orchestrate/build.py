@@ -24,12 +24,15 @@ import importlib
 import importlib.util
 import logging
 import os
+import resource
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 from aclkit import fileio, recipe as recipes
+from aclkit.provenance import utc_now
 from aclkit.executor import ExecutorConfig, run_tasks
 from aclkit.recipe import Recipe, SceneSpec
 from aclkit.scene_format import (SceneLayout, clear_build_failure, invalidate, partial_folder, verify_manifest,
@@ -55,6 +58,8 @@ class SceneResult:
     status: str  # "complete", "upgraded" (new stages added), "skipped" (already complete) or "failed"
     detail: str = ""
 
+
+BUILD_TIMES = "build.json"  # per stage: wall and CPU seconds of its last run (datasets/FORMAT.md)
 
 # Recipe keys that change no scene: a dataset built before their text changed keeps its scenes.
 COSMETIC_RECIPE_KEYS = ("description",)
@@ -149,6 +154,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         if stage_marker(work, stage).exists():
             continue
         log.info("%s: stage %s", spec.scene_id, stage)
+        started = _clock()
         try:
             problem = stage_function(stage)(spec, recipe_file, work)
         except OSError as e:  # a full disk, a vanished mount: the partial folder stays hidden, resumable
@@ -164,12 +170,34 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
             write_build_failure(scene_dir, stage, problem)  # a long unattended build must not hide it
             return SceneResult(spec.scene_id, spec.split, "failed", f"{stage}: {problem}")
         mark_finished(work, stage)
+        record_stage_time(work, stage, started)
     for stage in finished:
         stage_marker(work, stage).unlink()
     _remove_temporaries(work, "a stage's killed writer")  # e.g. a renderer killed after its last frame
     write_manifest(work, scene_manifest_record(finished))
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
+
+
+def _clock() -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and of its finished children): a stage's subprocesses
+    (Blender, the spawned worker pools) are counted once they have been waited for, which every stage does."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.time(), own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def record_stage_time(work: Path, stage: str, started: tuple[float, float]) -> None:
+    """Add the finished stage's wall and CPU seconds to the scene's ``build.json`` (``BUILD_TIMES``): what
+    each stage cost when it last ran, kept when a later upgrade reruns only some stages."""
+    wall0, cpu0 = started
+    wall1, cpu1 = _clock()
+    path = work / BUILD_TIMES
+    record = fileio.read_json(path) if path.is_file() else {}
+    stages = record.get("stages") if isinstance(record.get("stages"), dict) else {}
+    stages[stage] = {"version": STAGE_VERSIONS[stage], "wall_s": round(wall1 - wall0, 3),
+                     "cpu_s": round(cpu1 - cpu0, 3), "finished_utc": utc_now(), "cpus": os.cpu_count()}
+    fileio.write_json(path, {"stages": {k: stages[k] for k in SCENE_STAGES if k in stages}})
 
 
 def _forget_outdated_stages(work: Path, scene_id: str, stages: Sequence[str]) -> None:

@@ -326,3 +326,30 @@ def test_an_interrupted_build_resumes_only_from_current_stage_versions(tmp_path,
     # A marker written before markers held a version (empty) counts as version 1.
     st.stage_marker(work, "scan").write_text("")
     assert st.marked_version(work, "scan") == 1
+
+
+def test_each_stage_records_its_wall_and_cpu_time_children_included(tmp_path, fake_builder, monkeypatch):
+    import subprocess
+
+    def scan(spec, recipe_file, work):
+        # CPU spent in a child process (as Blender's and the worker pools' is) counts once it is waited for.
+        subprocess.run([sys.executable, "-c", "import time\nt = time.process_time()\n"
+                                              "while time.process_time() - t < 0.4: pass"], check=True)
+        (work / "scan.txt").write_text("planned")
+
+    monkeypatch.setitem(stages.SCENE_STAGES, "scan", scan)
+    out = tmp_path / "data"
+    build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene",))
+    scene = out / "scenes" / "tiny-train-00"
+    first = fileio.read_json(scene / build.BUILD_TIMES)["stages"]
+    assert list(first) == ["scene"] and first["scene"]["version"] == stages.STAGE_VERSIONS["scene"]
+    build.build_dataset(recipe_file(tmp_path, train=1, test=0), out, stages=("scene", "scan"))
+    times = fileio.read_json(scene / build.BUILD_TIMES)["stages"]
+    assert list(times) == ["scene", "scan"]
+    assert times["scene"] == first["scene"]  # the upgrade ran only the scan: the scene's record stays
+    assert 0.35 <= times["scan"]["cpu_s"] <= times["scan"]["wall_s"] + 0.5
+    assert times["scan"]["version"] == stages.STAGE_VERSIONS["scan"]
+    from aclkit.scene_format import verify_manifest
+
+    assert verify_manifest(scene) == []
+    assert build.BUILD_TIMES in fileio.read_json(scene / "manifest.json")["files"]  # checksummed with the rest

@@ -25,7 +25,8 @@ from policy.scene_uncertainty.world_driven import candidate_points
 
 EVERY = 6  # the stand-in render keeps every 6th frame of the room's stream: 24 of 144 (fast)
 STAGES = ("scene", "scan", "render", "model", "relocaliser")
-TIMED = {"relocaliser/info.json": ("seconds",)}  # files recording how long a stage took: compared without it
+TIMED = {"relocaliser/info.json": ("seconds",),  # files recording how long a stage took: compared without it
+         "build.json": ("stages",)}
 
 
 def blender_stand_ins(source: Path) -> dict:
