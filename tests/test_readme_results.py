@@ -12,6 +12,8 @@
     link): the file must exist and pass the schema check, every row's first cell must name one of its methods
     (the method's ``label`` or its id), and every number of the row outside the first column and the
     "paper" columns must be one of that method's numbers in the file, rounded as printed;
+  - ``results/<dataset>/live/<stop rule>/live_vs_cached.json`` (``eval.mode_agreement``): the same check against
+    the method's numbers there (cached and live accuracy, their difference and interval, starts);
   - or, for a table from an evaluation that was never committed, the words ``the evaluation of
     YYYY-MM-DD, whose report was not committed`` (what the README already says of those tables): such a
     table is not checked, but it can no longer pass unmarked.
@@ -34,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 
 SUMMARY_MARKER = re.compile(r"results/[\w.-]+/[\w.-]+/[\w.-]+/summary\.json")
+AGREEMENT_MARKER = re.compile(r"results/[\w.-]+/live/[\w.-]+/live_vs_cached\.json")
 UNCOMMITTED_MARKER = re.compile(r"the\s+evaluation\s+of\s+(\d{4}-\d{2}-\d{2}),\s+whose\s+report\s+was\s+not\s+committed",
                                 re.I)  # across line breaks, as Markdown prose wraps
 THRESHOLD_PHRASES = re.compile(r"\b(?:5 cm / 5°|20 cm / 90°)")
@@ -216,6 +219,7 @@ def results_tables(text: str) -> list[dict[str, Any]]:
         for start, header, rows in tables(lines):
             prose = "\n".join(lines[consumed:start])
             found = [(m.start(), {"source": "summary", "path": m.group(0)}) for m in SUMMARY_MARKER.finditer(prose)]
+            found += [(m.start(), {"source": "agreement", "path": m.group(0)}) for m in AGREEMENT_MARKER.finditer(prose)]
             found += [(m.start(), {"source": "uncommitted", "date": m.group(1)})
                       for m in UNCOMMITTED_MARKER.finditer(prose)]
             if found:
@@ -260,7 +264,16 @@ def check_results_table(table: dict[str, Any], root: Path = REPO) -> list[str]:
     path = root / marker["path"]
     if not path.is_file():
         return [f"{where}: its source {marker['path']} does not exist"]
-    summary = read_summary(path)
+    if marker["source"] == "agreement":
+        from eval.mode_agreement import read_agreement
+
+        record = read_agreement(path.parent)
+        summary = {"methods": {m: {**r, "label": r["label"]} for m, r in record["methods"].items()}}
+        numbers_of = lambda m: numeric(leaves({k: v for k, v in summary["methods"][m].items()  # noqa: E731
+                                               if k != "scenes"}))
+    else:
+        summary = read_summary(path)
+        numbers_of = lambda m: summary_numbers(summary, m)  # noqa: E731
     problems = []
     checked = [i for i, h in enumerate(table["header"]) if i > 0 and not h.lower().startswith("paper")]
     for row in table["rows"]:
@@ -268,7 +281,7 @@ def check_results_table(table: dict[str, Any], root: Path = REPO) -> list[str]:
         if not methods:
             problems.append(f"{where}: row {row[0]!r} names no method of {marker['path']}")
             continue
-        allowed = [v for m in methods for v in summary_numbers(summary, m)]
+        allowed = [v for m in methods for v in numbers_of(m)]
         for i in checked:
             for n in numbers(row[i] if i < len(row) else ""):
                 if not matches(n, allowed):
@@ -360,3 +373,23 @@ def test_a_table_sourced_from_a_summary_is_checked_against_it(summary_root):
     assert any("names no method" in p for p in check_results_table(results_tables(unknown)[0], summary_root))
     missing = good.replace(rel, "results/oracle/cached/paper/summary.json")
     assert any("does not exist" in p for p in check_results_table(results_tables(missing)[0], summary_root))
+
+
+def test_a_table_sourced_from_a_live_against_cached_record_is_checked_against_it(tmp_path):
+    from aclkit import fileio
+    from eval.mode_agreement import AGREEMENT_FILE, AGREEMENT_FORMAT, AGREEMENT_VERSION
+
+    rel = f"results/x/live/ambiguity/{AGREEMENT_FILE}"
+    row = {"label": "Turn-around", "starts": 40, "scenes": ["x-test-00"],
+           "fine": {"cached": {"acc": 35.0, "successes": 14, "ci95": [22.1, 50.5]},
+                    "live": {"acc": 37.5, "successes": 15, "ci95": [24.2, 52.9]},
+                    "difference": 2.5, "ci95": [-5.0, 10.0], "agree": True}}
+    fileio.write_json(tmp_path / rel, {"format": AGREEMENT_FORMAT, "version": AGREEMENT_VERSION,
+                                       "methods": {"turn-around": row}})
+    good = (f"## Results against the paper\n\nFrom `{rel}`.\n\n| method | starts | cached | live | live − cached |\n"
+            "|---|---|---|---|---|\n| Turn-around | 40 | 35.0 % | 37.5 % | +2.5 [−5.0, +10.0] |\n")
+    (table,) = results_tables(good)
+    assert table["marker"] == {"source": "agreement", "path": rel}
+    assert check_results_table(table, tmp_path) == []
+    assert any("'37.6 %'" in p for p in check_results_table(results_tables(good.replace("37.5 %", "37.6 %"))[0],
+                                                          tmp_path))
