@@ -91,7 +91,8 @@ addon: install
 	$(PY) blender_addon/build_addon.py
 
 # PPO training (policy/agent/train.py): TensorBoard logs, checkpoints and the exported policy in runs/<name>/;
-# rerunning resumes from the newest checkpoint.
+# a config with a teacher: block (cpu-small-teacher) first imitates the oracle teacher (docs/teacher.md);
+# rerunning resumes from the newest checkpoint (and skips finished imitation phases).
 train: install
 	$(PY) -m policy.agent.train --config $(CONFIG)
 

@@ -379,10 +379,13 @@ def _convert(value: Any, tp: Any, where: Path | str, key: str) -> Any:
             raise FormatError(where, f"key '{key}': expected a mapping, got {type(value).__name__}")
         return from_dict(tp, value, where, prefix=f"{key}.")
     if origin in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(typing.get_args(tp)):
+            return None
+        if len(args) == 1:  # X | None: X's own error names the key (a nested dataclass' the nested key)
+            return _convert(value, args[0], where, key)
         errors = []
-        for arg in typing.get_args(tp):
-            if arg is type(None) and value is None:
-                return None
+        for arg in args:
             try:
                 return _convert(value, arg, where, key)
             except FormatError as e:

@@ -70,7 +70,7 @@ class MethodSpec:
         settings match ("" for a variant the paper does not report, e.g. without M_cd but with R_e)."""
         if self.kind != "learned":
             return self.name
-        return paper_variant(learned_parts(self.policy_path))
+        return config_variant(learned_config(self.policy_path))
 
 
 # The paper's learned variants by the parts they keep (R_e, M_cd, M_wd): its ablations all drop R_e.
@@ -86,6 +86,11 @@ def paper_variant(parts: dict[str, bool]) -> str:
 def learned_parts(path: str | Path) -> dict[str, bool]:
     """Which of the paper's ablated parts a policy was trained with: the exploration reward R_e and the
     camera-/world-driven maps M_cd / M_wd (read from its training configuration, no network loaded)."""
+    return config_parts(learned_config(path))
+
+
+def learned_config(path: str | Path) -> dict:
+    """The training configuration of an exported policy (its config.yaml) or of an SB3 checkpoint (its run's)."""
     import zipfile
 
     import yaml
@@ -105,7 +110,14 @@ def learned_parts(path: str | Path) -> dict[str, bool]:
                 break
     if not isinstance(cfg, dict):
         raise FormatError(path, "no training configuration (config.yaml) found for this policy")
-    return config_parts(cfg)
+    return cfg
+
+
+def config_variant(cfg: dict) -> str:
+    """The PAPER_* key of a policy trained with this configuration. "" for one pre-trained by imitation of the
+    oracle teacher (a ``teacher:`` block, ``policy.agent.imitation``): not the paper's recipe (PPO from scratch),
+    whose own row stays beside it, so the table shows what the teacher adds."""
+    return "" if cfg.get("teacher") else paper_variant(config_parts(cfg))
 
 
 def config_parts(cfg: dict) -> dict[str, bool]:
@@ -149,9 +161,10 @@ def spec(name: str) -> MethodSpec:
         if not path.is_file():
             raise FormatError(path, f"method {name!r}: exported policy not found")
         stem = path.stem.removeprefix("policy-")
-        parts = learned_parts(path)
-        off = [k for k, on in parts.items() if not on]
-        what = ("full" if not off else "w/o " + " & ".join(off)) + (", sampled" if sampled else "")
+        cfg = learned_config(path)
+        off = [k for k, on in config_parts(cfg).items() if not on]
+        what = ("full" if not off else "w/o " + " & ".join(off)) + (", teacher" if cfg.get("teacher") else "") + \
+            (", sampled" if sampled else "")
         return MethodSpec(name, f"Learned {stem} ({what})", "learned", str(path.resolve()), sampled)
     raise ValueError(f"unknown method {name!r}; known: {', '.join(BASELINES)}, learned:<name>, "
                      f"learned-sampled:<name>, all")

@@ -11,22 +11,18 @@ ceiling of any policy with this perception, stop rule and step limit: a
 policy can only do worse (it does not know its pose, and its motion is
 noisy). The report shows it per scene beside the methods (``eval.report``).
 
-The search is a breadth-first search over the poses the actions reach from
-the start with **nominal, noise-free motion** (the motion model's mean; the
-real steps are noisy, so a real agent may need more or fewer steps; the
-ceiling is the noise-free one). A forward step is blocked exactly as the
-environment blocks it (``policy.agent.motion.path_is_free`` along the step,
-the agent stays put), turns never collide. Poses closer than ``key_m`` in x
-and y with the same heading count as one (the first one reached is kept and
-its exact pose is the one expanded), which keeps the search finite; the
-lattice answers in 25 cm cells, so a 2.5 cm key loses practically nothing. A
-pose where the stop rule fires on a *wrong* estimate ends the episode there
-(the environment terminates it), so the search never passes through one.
-Perception at a pose is the cached mode's (``policy.agent.env.perceive_cached``:
-the nearest lattice node and heading, its first finite hypothesis with its
-error carried to the pose, the stop rule's verdict from the lattice), computed
-for whole search levels at once (``LatticeVerdicts``; ``tests/test_oracle.py``
-checks it against the environment pose for pose).
+The search (``policy.agent.lattice_search``, where it lives so that the
+training teacher ``policy.agent.teacher`` uses the same one) is a
+breadth-first search over the poses the actions reach from the start with
+**nominal, noise-free motion** (the motion model's mean; the real steps are
+noisy, so a real agent may need more or fewer steps; the ceiling is the
+noise-free one). A forward step is blocked exactly as the environment blocks
+it, turns never collide, poses closer than ``key_m`` with the same heading
+are one search state, and a pose where the stop rule fires on a *wrong*
+estimate ends the episode there, so the search never passes through one.
+Perception at a pose is the cached mode's, computed for whole search levels
+at once (``LatticeVerdicts``; ``tests/test_oracle.py`` checks it against the
+environment pose for pose).
 
 Every plan is then replayed in the environment itself with the motion noise
 set to zero (``replay``): the ceiling counts what that replay gives (it agrees
@@ -39,214 +35,18 @@ judges pairs of frames and has no ceiling here.
 from __future__ import annotations
 
 import dataclasses
-import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from aclkit.conventions import PlanarPose, world_from_cam_planar
-from policy.agent.env import FRAME_RULES, EnvConfig, lattice_pose, lattice_stop, scene_data, scene_lattice
-from policy.agent.motion import FORWARD, TURN_LEFT, TURN_RIGHT
+from aclkit.conventions import PlanarPose
+from policy.agent.env import FRAME_RULES, EnvConfig, scene_data
+# The search itself lives below eval, so the training teacher (policy.agent.teacher) uses the same one.
+from policy.agent.lattice_search import (LatticeVerdicts, OracleConfig, OraclePlan, noise_free,  # noqa: F401
+                                         plan)
 
 ORACLE_NAME = "oracle ceiling"  # how the report names it (never a method name of eval.methods)
-_CHUNK = 2 ** 22  # node x pose distances computed at once in the nearest-node search
-
-
-@dataclass(frozen=True)
-class OracleConfig:
-    """The search's settings. Metres."""
-
-    key_m: float = 0.025  # poses closer than this in x and y with the same heading are one search state
-    max_states: int = 2_000_000  # a search that visits more gives up (reported as not reached)
-    verify: bool = True  # replay every plan in the noise-free environment and count what the replay gives
-
-    def __post_init__(self) -> None:
-        if not self.key_m > 0 or self.max_states < 1:
-            raise ValueError("OracleConfig: key_m must be positive and max_states >= 1")
-
-
-@dataclass
-class OraclePlan:
-    """The oracle's answer for one start."""
-
-    start: PlanarPose
-    reached: bool  # a correct stop within the step limit
-    actions: list[int] = field(default_factory=list)  # the shortest sequence (empty: the start itself stops)
-    states: int = 0  # search states visited
-    ended_by: str = ""  # "correct-stop", "wrong-stop-at-start", "no-path" (within the limit), "state-limit"
-    replay_agrees: bool | None = None  # the noise-free environment's replay reached the same (None: not replayed)
-
-    @property
-    def steps(self) -> int | None:
-        return len(self.actions) if self.reached else None
-
-
-# ------------------------------------------------------------------ perception
-
-
-class LatticeVerdicts:
-    """The cached perception's verdict at many true poses at once: does the stop rule fire, and is the estimate
-    correct (``perceive_cached`` and ``ActiveLocalizationEnv._info``, vectorised)."""
-
-    def __init__(self, scene_dir: str | Path, config: EnvConfig):
-        if FRAME_RULES[config.stop_rule] != config.stop_rule:
-            raise ValueError(f"the oracle plans per-frame stop rules only, not {config.stop_rule!r}")
-        root = str(Path(scene_dir).resolve())
-        self.config = config
-        self.lattice = lat = scene_lattice(root)
-        n, k = lat.n_nodes, lat.n_headings
-        # The estimate is the first finite hypothesis of the frame (perceive_cached drops non-finite ones).
-        finite = np.all(np.isfinite(lat.hypotheses.reshape(n, k, lat.hypotheses.shape[2], 16)), axis=-1)
-        finite &= np.arange(lat.hypotheses.shape[2])[None, None] < lat.n_hypotheses[..., None]
-        self.has = finite.any(axis=-1)
-        first = np.argmax(finite, axis=-1)
-        # E = H T_lattice^-1: the estimate at a true pose T is E T (the lattice's error carried to T).
-        self.carry = np.full((n, k, 4, 4), np.nan)
-        self.stop = np.zeros((n, k), bool)
-        for i, j in zip(*np.nonzero(self.has)):
-            h = np.asarray(lat.hypotheses[i, j, first[i, j]], np.float64)
-            self.carry[i, j] = h @ np.linalg.inv(lattice_pose(lat, int(i), int(j)))
-            self.stop[i, j] = lattice_stop(lat, int(i), int(j), config)
-        r = self.carry[..., :3, :3]
-        cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-        self.rot_err_deg = np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=-1.0), -1.0, 1.0)))
-
-    def nearest(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(node, heading) indices as ``PoseLattice.nearest`` gives them, for arrays of poses."""
-        pos = self.lattice.positions
-        nodes = np.empty(len(x), np.int64)
-        step = max(1, _CHUNK // max(1, len(pos)))
-        for a in range(0, len(x), step):
-            d2 = (pos[None, :, 0] - x[a:a + step, None]) ** 2 + (pos[None, :, 1] - y[a:a + step, None]) ** 2
-            nodes[a:a + step] = np.argmin(d2, axis=1)
-        k = self.lattice.n_headings
-        headings = np.round(_wrap(yaw) / (2.0 * math.pi / k)).astype(np.int64) % k
-        return nodes, headings
-
-    def verdicts(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(stops, correct): the stop rule fires (the env's ``confident``), the estimate is within success_cm /
-        success_deg of the true pose (its ``success``); both (M,) bool."""
-        node, heading = self.nearest(x, y, yaw)
-        stops = self.has[node, heading] & self.stop[node, heading]
-        c = self.config
-        e = self.carry[node, heading]  # (M, 4, 4)
-        truth = _world_from_cam(x, y, yaw)
-        est_t = np.einsum("mij,mj->mi", e[:, :3, :3], truth[:, :3, 3]) + e[:, :3, 3]
-        cm = 100.0 * np.linalg.norm(est_t - truth[:, :3, 3], axis=1)
-        deg = self.rot_err_deg[node, heading]
-        correct = self.has[node, heading] & (np.nan_to_num(deg, nan=np.inf) < c.success_deg) & \
-            (np.nan_to_num(cm, nan=np.inf) < c.success_cm)
-        return stops, correct
-
-
-def _wrap(yaw: np.ndarray) -> np.ndarray:
-    w = np.fmod(yaw, 2.0 * math.pi)
-    w = np.where(w < 0.0, w + 2.0 * math.pi, w)
-    return np.where(w >= 2.0 * math.pi, 0.0, w)
-
-
-def _world_from_cam(x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """``world_from_cam_planar`` for arrays of poses, (M, 4, 4)."""
-    base = world_from_cam_planar(PlanarPose(0.0, 0.0, 0.0))
-    out = np.repeat(base[None], len(x), axis=0)
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz = np.zeros((len(x), 3, 3))
-    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
-    out[:, :3, :3] = rz @ base[:3, :3]
-    out[:, 0, 3], out[:, 1, 3] = x, y
-    return out
-
-
-# ------------------------------------------------------------------ the search
-
-
-def _segments_free(tmap, x0, y0, x1, y1, step_m: float | None) -> np.ndarray:
-    """``path_is_free`` for arrays of straight segments."""
-    step = step_m or tmap.resolution
-    length = np.hypot(x1 - x0, y1 - y0)
-    out = np.ones(len(x0), bool)
-    n_all = np.maximum(1, np.ceil(length / step).astype(np.int64))
-    for n in np.unique(n_all):
-        sel = np.nonzero(n_all == n)[0]
-        t = np.linspace(0.0, 1.0, int(n) + 1)
-        px = x0[sel, None] + t[None] * (x1[sel] - x0[sel])[:, None]
-        py = y0[sel, None] + t[None] * (y1[sel] - y0[sel])[:, None]
-        free = tmap.is_free(np.stack([px.ravel(), py.ravel()], axis=1)).reshape(len(sel), -1)
-        out[sel] = free.all(axis=1)
-    return out
-
-
-def plan(verdicts: LatticeVerdicts, tmap, start: PlanarPose, config: EnvConfig,
-         oracle: OracleConfig = OracleConfig()) -> OraclePlan:
-    """The shortest nominal action sequence from ``start`` to a correct stop within ``config.max_steps``."""
-    motion = config.motion
-    turn = math.radians(motion.turn_deg)
-    xs, ys, yaws = [np.array([start.x])], [np.array([start.y])], [np.array([start.yaw])]
-    parents, actions = [np.array([-1])], [np.array([-1])]
-    stops, correct = verdicts.verdicts(xs[0], ys[0], yaws[0])
-    if stops[0]:
-        return OraclePlan(start, bool(correct[0]), [], 1, "correct-stop" if correct[0] else "wrong-stop-at-start")
-
-    def keys(x, y, yaw):
-        kx = np.round(x / oracle.key_m).astype(np.int64)
-        ky = np.round(y / oracle.key_m).astype(np.int64)
-        kh = np.round(_wrap(yaw) * 1e6).astype(np.int64)
-        return list(zip(kx.tolist(), ky.tolist(), kh.tolist()))
-
-    seen = set(keys(xs[0], ys[0], yaws[0]))
-    frontier = np.array([0])
-    total = 1
-    X, Y, YAW = xs[0], ys[0], yaws[0]
-    for _depth in range(1, config.max_steps + 1):
-        fx, fy, fyaw = X[frontier], Y[frontier], YAW[frontier]
-        nx = fx - motion.forward_m * np.sin(fyaw)
-        ny = fy + motion.forward_m * np.cos(fyaw)
-        free = _segments_free(tmap, fx, fy, nx, ny, motion.collision_step_m)
-        # Children in the order (parent, action): forward (when free), left, right.
-        cx = np.stack([nx, fx, fx], 1)
-        cy = np.stack([ny, fy, fy], 1)
-        cyaw = np.stack([fyaw, _wrap(fyaw + turn), _wrap(fyaw - turn)], 1)
-        ca = np.broadcast_to(np.array([FORWARD, TURN_LEFT, TURN_RIGHT]), cx.shape)
-        cp = np.broadcast_to(frontier[:, None], cx.shape)
-        ok = np.stack([free, np.ones_like(free), np.ones_like(free)], 1)
-        cx, cy, cyaw, ca, cp = cx[ok], cy[ok], cyaw[ok], ca[ok], cp[ok]
-        new = []
-        for i, key in enumerate(keys(cx, cy, cyaw)):
-            if key not in seen:
-                seen.add(key)
-                new.append(i)
-        if not new:
-            return OraclePlan(start, False, [], total, "no-path")
-        new = np.asarray(new)
-        cx, cy, cyaw, ca, cp = cx[new], cy[new], cyaw[new], ca[new], cp[new]
-        idx = total + np.arange(len(new))
-        total += len(new)
-        X, Y, YAW = np.concatenate([X, cx]), np.concatenate([Y, cy]), np.concatenate([YAW, cyaw])
-        parents.append(cp)
-        actions.append(ca)
-        stops, correct = verdicts.verdicts(cx, cy, cyaw)
-        goal = np.nonzero(stops & correct)[0]
-        if len(goal):
-            par, act = np.concatenate(parents), np.concatenate(actions)
-            seq, s = [], int(idx[goal[0]])
-            while par[s] >= 0:
-                seq.append(int(act[s]))
-                s = int(par[s])
-            return OraclePlan(start, True, seq[::-1], total, "correct-stop")
-        if total > oracle.max_states:
-            return OraclePlan(start, False, [], total, "state-limit")
-        frontier = idx[~stops]  # a stop on a wrong estimate ends the episode: never expanded
-        if not len(frontier):
-            return OraclePlan(start, False, [], total, "no-path")
-    return OraclePlan(start, False, [], total, "no-path")
-
-
-def noise_free(config: EnvConfig) -> EnvConfig:
-    """``config`` in cached mode with its motion noise set to zero (the oracle's nominal motion)."""
-    return dataclasses.replace(config, mode="cached",
-                               motion=dataclasses.replace(config.motion, sigma_position_m=0.0, sigma_yaw_deg=0.0))
 
 
 def replay(env, start: PlanarPose, actions: Sequence[int]) -> tuple[bool, int]:

@@ -14,6 +14,9 @@ writes to ``<out_dir>/<name>/``::
     policy-<name>.zip    the exported policy: network weights, configuration, curves.csv and provenance
                          (git revision, the run's start and end, steps, training scenes and their stage
                          versions); no optimizer state (small)
+    teacher/, teacher.csv  with a ``teacher:`` block only: the imitation phases before PPO (behaviour
+                         cloning and DAgger on the oracle teacher's labels, ``policy.agent.imitation``),
+                         their datasets, weights and one row of scalars per iteration
 
 Rerunning the same command resumes from the newest checkpoint until
 ``total_timesteps``. Parallel environments (``n_envs``) each sample their
@@ -49,7 +52,8 @@ from aclkit import fileio
 from aclkit.fileio import FormatError
 from aclkit.provenance import git_revision, utc_now
 from aclkit.recipe import REPO_ROOT, from_dict
-from policy.agent.env import EnvConfig
+from policy.agent.env import FRAME_RULES, EnvConfig
+from policy.agent.imitation import TEACHER_CSV, TeacherConfig
 from policy.agent.network import NetworkConfig
 
 log = logging.getLogger("aclkit.policy.train")
@@ -100,6 +104,9 @@ class TrainConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    # Imitation of the privileged oracle teacher before PPO (policy.agent.imitation). None, the default: PPO from
+    # scratch, the paper's recipe; such a configuration reads and writes exactly as before the field existed.
+    teacher: TeacherConfig | None = None
 
 
 def validate_config(cfg: TrainConfig, where: Path | str) -> TrainConfig:
@@ -124,6 +131,10 @@ def validate_config(cfg: TrainConfig, where: Path | str) -> TrainConfig:
     need(p.n_epochs >= 1, "ppo.n_epochs", "must be >= 1")
     need(0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1, "ppo.gamma", "gamma in (0, 1], gae_lambda in [0, 1]")
     need(p.clip_range > 0, "ppo.clip_range", "must be positive")
+    if cfg.teacher is not None:  # the teacher plans on the pose lattice with a per-frame stop rule
+        need(cfg.env.mode == "cached", "teacher", "imitation needs env.mode 'cached' (the teacher reads the lattice)")
+        need(FRAME_RULES[cfg.env.stop_rule] == cfg.env.stop_rule, "teacher",
+             f"the teacher plans per-frame stop rules only, not {cfg.env.stop_rule!r}")
     return cfg
 
 
@@ -150,7 +161,10 @@ def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
             return {k: plain(x) for k, x in v.items()}
         return v
 
-    return plain(dataclasses.asdict(cfg))
+    out = plain(dataclasses.asdict(cfg))
+    if out["teacher"] is None:  # no teacher: the dict (config.yaml, the export) is what it was before the field
+        del out["teacher"]
+    return out
 
 
 def available_configs() -> list[str]:
@@ -392,6 +406,12 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
                              custom_objects={"tensorboard_log": str(tb_dir) if tb_dir else None})
         else:
             model = build_model(cfg, vec, tb_dir)
+        imitation = None
+        if cfg.teacher is not None:  # behaviour cloning and DAgger first; skipped phase by phase once done
+            from policy.agent import imitation as im
+
+            imitation = (im.summary(im.finished_rows(run_dir, cfg.teacher)) if ckpt is not None
+                         else im.pretrain(cfg, model.policy, scenes, run_dir, progress, tensorboard, resume))
         start_steps = model.num_timesteps
         remaining = cfg.total_timesteps - start_steps
         started = utc_now()
@@ -400,14 +420,21 @@ def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool,
             callbacks = _callbacks(cfg, run_dir, cfg.total_timesteps)
             if not progress:
                 callbacks.callbacks = callbacks.callbacks[1:]
+            if cfg.teacher is not None and cfg.teacher.value_warmup_steps:
+                from policy.agent.imitation import value_warmup_callback
+
+                callbacks.callbacks.append(value_warmup_callback(cfg.teacher.value_warmup_steps))
             model.learn(remaining, callback=callbacks, reset_num_timesteps=ckpt is None, tb_log_name="ppo",
                         progress_bar=False)
         seconds = time.perf_counter() - t0
         model.save(run_dir / "final.zip")
         run_log = log_segment(run_dir, started, int(start_steps), int(model.num_timesteps))
         export = run_dir / f"policy-{cfg.name}.zip"
-        export_policy(model.policy, cfg, export, run_provenance(run_log, int(model.num_timesteps), scenes),
-                      curves=run_dir / CURVES_FILE)
+        meta = run_provenance(run_log, int(model.num_timesteps), scenes)
+        if imitation is not None:
+            meta["imitation"] = imitation
+        export_policy(model.policy, cfg, export, meta, curves=run_dir / CURVES_FILE,
+                      teacher_curves=run_dir / TEACHER_CSV if imitation is not None else None)
     finally:
         vec.close()
     return {"run_dir": str(run_dir), "export": str(export), "timesteps": int(model.num_timesteps),
@@ -448,9 +475,10 @@ def run_provenance(run_log: dict[str, Any], timesteps: int, scenes: list[Path]) 
 
 
 def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str, Any] | None = None,
-                  curves: Path | None = None) -> Path:
+                  curves: Path | None = None, teacher_curves: Path | None = None) -> Path:
     """Write the policy's weights (no optimizer state), its configuration, its provenance (``meta``) and its
-    training curves (``curves``, a ``curves.csv``, when given and present) as one small zip."""
+    training curves (``curves``, a ``curves.csv``, and ``teacher_curves``, the imitation's ``teacher.csv``, when
+    given and present) as one small zip."""
     import torch
 
     buf = io.BytesIO()
@@ -463,6 +491,8 @@ def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str
             z.writestr("weights.pt", buf.getvalue())
             if curves is not None and Path(curves).is_file():
                 z.write(curves, CURVES_FILE)
+            if teacher_curves is not None and Path(teacher_curves).is_file():
+                z.write(teacher_curves, TEACHER_CSV)
     return Path(path)
 
 
