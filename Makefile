@@ -33,11 +33,13 @@ MAP ?=
 QUERY ?=
 FOCAL ?=
 CONFIG ?= cpu-small
+FRAMES ?= ../shared/data/7scenes-redkitchen
 
-.PHONY: help install dataset test bench relocalise forest addon eval train clean-venv
+.PHONY: help install dataset real-scene test bench relocalise forest addon eval train clean-venv
 
 help:
 	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>] [WORKERS=n] [RAY_ADDRESS=addr]  build a dataset (installs on first use)"
+	@echo "make real-scene [FRAMES=dir] [OUT=data/real-<dir>]  a one-scene dataset from a real RGB-D sequence (7-Scenes layout)"
 	@echo "make test                                       run the test suite (installs on first use)"
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
@@ -64,6 +66,11 @@ $(STAMP): requirements.txt requirements-lock.txt pyproject.toml
 
 dataset: install
 	$(VENV)/bin/aclkit dataset --recipe $(RECIPE) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS))
+
+# A real posed RGB-D sequence as a one-scene dataset (orchestrate/real_scene.py): the TSDF world mesh, the real
+# keyframes as the basis stream, then the usual stages; `make eval DATA=<OUT>` evaluates it.
+real-scene: install
+	$(VENV)/bin/aclkit real-scene --frames $(FRAMES) $(if $(OUT),--out $(OUT))
 
 test: install
 	$(PY) -m pytest -q

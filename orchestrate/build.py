@@ -29,7 +29,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 from aclkit import fileio, recipe as recipes
 from aclkit.provenance import utc_now
@@ -106,9 +106,11 @@ def require_stage(module: str, what: str, issue: str) -> None:
                            "nothing was generated beyond recipe.yaml and splits.yaml")
 
 
-def stage_function(stage: str) -> StageFn:
-    """The function ``SCENE_STAGES`` names for ``stage``, imported now (a test may register a function itself)."""
-    fn = SCENE_STAGES[stage]
+def stage_function(stage: str, functions: Mapping[str, "str | StageFn"] | None = None) -> StageFn:
+    """The function ``functions`` (else ``SCENE_STAGES``) names for ``stage``, imported now (a test may register
+    a function itself). ``functions`` fills some of the stages' slots otherwise, e.g. a real scan's
+    (``pipeline.real_scene.REAL_SCENE_STAGES``)."""
+    fn = (functions or {}).get(stage) or SCENE_STAGES[stage]
     if callable(fn):
         return fn
     module, _, name = fn.partition(":")
@@ -125,13 +127,16 @@ def _remove_temporaries(work: Path, left_by: str) -> None:
 
 
 def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Sequence[str],
-                done: Sequence[str] = ()) -> SceneResult:
+                done: Sequence[str] = (), functions: Mapping[str, "str | StageFn"] | None = None,
+                manifest_extra: dict | None = None) -> SceneResult:
     """Run the stages in the scene's partial folder; write the manifest and move it into place.
 
     ``done`` lists stages a complete ``scene_dir`` already has (current
     versions): the scene is then upgraded (moved back to its partial folder with
     those stages marked finished) instead of rebuilt. ``stages`` should include
     the stages the scene had that are not in ``done`` (outdated ones run again).
+    ``functions`` overrides the functions of some stages (``stage_function``);
+    ``manifest_extra`` adds to what the manifest records of the build.
     """
     work = partial_folder(scene_dir)
     if done and scene_dir.is_dir():
@@ -156,7 +161,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
         log.info("%s: stage %s", spec.scene_id, stage)
         started = _clock()
         try:
-            problem = stage_function(stage)(spec, recipe_file, work)
+            problem = stage_function(stage, functions)(spec, recipe_file, work)
         except OSError as e:  # a full disk, a vanished mount: the partial folder stays hidden, resumable
             problem = f"write error {e.strerror or e} ({e.filename or work})"
             try:
@@ -174,7 +179,7 @@ def build_scene(spec: SceneSpec, recipe_file: Path, scene_dir: Path, stages: Seq
     for stage in finished:
         stage_marker(work, stage).unlink()
     _remove_temporaries(work, "a stage's killed writer")  # e.g. a renderer killed after its last frame
-    write_manifest(work, scene_manifest_record(finished))
+    write_manifest(work, {**scene_manifest_record(finished), **(manifest_extra or {})})
     os.replace(work, scene_dir)
     return SceneResult(spec.scene_id, spec.split, "upgraded" if done else "complete")
 

@@ -141,9 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_export)
 
     from eval import cli as eval_cli  # these register their own sub-commands and options
+    from orchestrate import real_scene
     from pipeline import qa_stage
     from policy.relocaliser import tool as relocalise_tool
 
+    real_scene.add_parser(sub)
     qa_stage.add_parser(sub)
     relocalise_tool.add_parser(sub)
     eval_cli.add_parser(sub)

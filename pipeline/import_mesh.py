@@ -5,7 +5,8 @@
 Reads PLY / OBJ / glTF (GLB) through Open3D, with vertex colours or a base
 colour texture (sampled at the vertices), rotates the given up axis onto +z,
 scales to metres, moves the floor (estimated, or ``--floor-z`` in the input
-frame after rotation and scaling) to z = 0 and writes, like the procedural
+frame after rotation and scaling) to z = 0 (scene.yaml's ``world_from_input``
+is that transform) and writes, like the procedural
 builder: mesh/scene.ply, mesh/scene.xml, maps/traversable.{yaml,png},
 preview.png, scene.yaml and manifest.json (last).
 """
@@ -118,36 +119,63 @@ def _texture_to_vertex_colors(mesh, n_vertices: int, faces: np.ndarray) -> np.nd
 def import_mesh(mesh_path: Path | str, out: Path | str, scene_id: str, up: str = "+z", scale: float = 1.0,
                 floor_z: float | None = None, map_params: MapParams | None = None) -> SceneMetadata:
     """Write a scene folder for an external mesh (see the module docstring). Returns its metadata."""
+    v, colors, faces, colour_source = read_mesh(mesh_path)
+    return import_arrays(v, colors, faces, out, scene_id, up, scale, floor_z, map_params,
+                         statistics={"source_mesh": str(Path(mesh_path).resolve()), "colour_source": colour_source})
+
+
+def import_arrays(v: np.ndarray, colors: np.ndarray, faces: np.ndarray, out: Path | str, scene_id: str,
+                  up: str | np.ndarray = "+z", scale: float = 1.0, floor_z: float | None = None,
+                  map_params: MapParams | None = None, statistics: dict | None = None,
+                  known_floor: np.ndarray | None = None, known_floor_radius_m: float = 0.0,
+                  recipe: str = "import", split: str = "unassigned", seed: int = 0, rooms: int = 0,
+                  title: str = "imported") -> SceneMetadata:
+    """``import_mesh`` of a mesh in memory: vertices (N, 3), colours (N, 3) uint8 and faces (M, 3) in the input
+    frame, ``up`` a named axis, 'ux,uy,uz' or a vector (3,).
+
+    ``known_floor`` (K, 3), input frame: places known to be above the floor (a real scan's camera centres),
+    turned and scaled like the mesh; the map counts the floor within ``known_floor_radius_m`` of their
+    footprints as floor (``pipeline.traversable.compute_map``). ``statistics`` are added to scene.yaml's.
+    """
     if not (np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number, got {scale}")
     params = map_params or MapParams()
-    v, colors, faces, colour_source = read_mesh(mesh_path)
-    rot = rotation_to_z(parse_up(up))
-    v = (v @ rot.T) * scale
+    rot = rotation_to_z(parse_up(up) if isinstance(up, str) else np.asarray(up, np.float64) / np.linalg.norm(up))
+    v = (np.asarray(v, np.float64) @ rot.T) * scale
     fz = estimate_floor_height(v, faces) if floor_z is None else float(floor_z)
     v[:, 2] -= fz
-    result = compute_map(v, faces, params, floor_z=0.0)
+    known_xy = None
+    if known_floor is not None:
+        known_xy = ((np.asarray(known_floor, np.float64).reshape(-1, 3) @ rot.T) * scale)[:, :2]
+    result = compute_map(v, faces, params, floor_z=0.0, known_floor_xy=known_xy,
+                         known_floor_radius_m=known_floor_radius_m)
     layout = SceneLayout(Path(out))
     vf = v.astype(np.float32)
     top = float(np.percentile(v[:, 2], 99.5))
-    write_mesh_map_preview(layout, vf, colors, faces, [], result, top, f"{scene_id} (imported)",
-                           f"aclkit imported scan {scene_id}")
+    write_mesh_map_preview(layout, vf, colors, faces, [], result, top, f"{scene_id} ({title})",
+                           f"aclkit {title} scan {scene_id}")
     res = params.resolution_m
+    world_from_input = np.eye(4)
+    world_from_input[:3, :3] = scale * rot
+    world_from_input[2, 3] = -fz
     stats = {
-        "source_mesh": str(Path(mesh_path).resolve()),
-        "colour_source": colour_source,
-        "up_axis": up,
+        **(statistics or {}),
+        "up_axis": up if isinstance(up, str) else ",".join(repr(float(x)) for x in np.ravel(up)),
         "scale": scale,
         "rotation_to_z_up": rot.tolist(),
         "floor_z_input_frame_m": fz,
         "floor_z_estimated": floor_z is None,
-        "observed_floor_area_m2": round(float(result.has_floor.sum()) * res * res, 4),
+        "world_from_input": world_from_input.tolist(),  # input-frame points (metres after scale) to the world
+        "observed_floor_area_m2": round(float(result.observed_floor.sum()) * res * res, 4),
         "vertices": int(len(v)),
         "triangles": int(len(faces)),
         **map_statistics(result),
     }
-    meta = SceneMetadata(scene_id=scene_id, seed=0, recipe="import", generator=GENERATOR, split="unassigned",
-                         area_m2=stats["observed_floor_area_m2"], rooms=0,
+    if result.known_floor is not None:
+        stats["known_floor_radius_m"] = known_floor_radius_m
+        stats["floor_area_m2"] = round(float(result.has_floor.sum()) * res * res, 4)
+    meta = SceneMetadata(scene_id=scene_id, seed=seed, recipe=recipe, generator=GENERATOR, split=split,
+                         area_m2=stats.get("floor_area_m2", stats["observed_floor_area_m2"]), rooms=rooms,
                          bounds_min=[float(x) for x in vf.min(0)], bounds_max=[float(x) for x in vf.max(0)],
                          statistics=plain(stats))
     write_metadata(layout, meta)

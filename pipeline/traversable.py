@@ -6,8 +6,11 @@ metres; the map is a ``aclkit.scene_format.TraversableMap`` (row 0 = largest y).
 A cell is free when
 
 1. it has floor: a ray cast down from ``step_height`` above the floor level
-   meets an up-facing surface within ``step_height + floor_tolerance``
-   (for scans, holes up to ``floor_fill_radius`` in that floor are closed);
+   meets an up-facing surface within ``step_height + floor_tolerance``, or
+   (for a real scan, given ``known_floor_xy``) it lies within
+   ``known_floor_radius_m`` of where the operator carried the camera, whose
+   floor a handheld sensor looking ahead never sees; for scans, holes up to
+   ``floor_fill_radius`` in that floor are closed;
 2. no geometry in the agent's height band
    [floor + step_height, floor + body_height] comes closer to the cell centre
    than ``agent_radius``: band geometry is rasterised conservatively (every
@@ -118,6 +121,8 @@ class MapResult:
     has_floor: np.ndarray
     clear: np.ndarray  # has floor and far enough from obstacles, before the component step
     floor_z: float
+    known_floor: np.ndarray | None = None  # floor given by known_floor_xy (compute_map), None without
+    observed_floor: np.ndarray | None = None  # has_floor from the mesh alone (holes filled), without known_floor
 
 
 def grid_frame(xy_min: np.ndarray, xy_max: np.ndarray, res: float) -> tuple[tuple[float, float], int, int]:
@@ -152,14 +157,27 @@ def floor_support(vertices: np.ndarray, faces: np.ndarray, origin: tuple[float, 
 
 
 def compute_map(vertices: np.ndarray, faces: np.ndarray, params: MapParams, floor_z: float = 0.0,
-                xy_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> MapResult:
-    """The traversable map of a mesh (vertices (N, 3) metres, faces (M, 3)) with its floor at ``floor_z``."""
+                xy_bounds: tuple[np.ndarray, np.ndarray] | None = None, known_floor_xy: np.ndarray | None = None,
+                known_floor_radius_m: float = 0.0) -> MapResult:
+    """The traversable map of a mesh (vertices (N, 3) metres, faces (M, 3)) with its floor at ``floor_z``.
+
+    ``known_floor_xy`` (K, 2) world x, y (metres): places known to stand on the floor (a real scan's camera
+    path); every cell within ``known_floor_radius_m`` of one counts as floor, and the map's extent includes
+    them. Obstacles still come from the mesh alone.
+    """
     vertices = np.ascontiguousarray(vertices, np.float64)
     faces = np.ascontiguousarray(faces, np.int64)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise ValueError(f"need vertices (N, 3) and a non-empty faces (M, 3), got {vertices.shape}, {faces.shape}")
     res = params.resolution_m
     lo, hi = xy_bounds if xy_bounds is not None else (vertices[:, :2].min(0), vertices[:, :2].max(0))
+    known_xy = None
+    if known_floor_xy is not None and len(known_floor_xy):
+        known_xy = np.asarray(known_floor_xy, np.float64).reshape(-1, 2)
+        if not (np.all(np.isfinite(known_xy)) and known_floor_radius_m >= 0):
+            raise ValueError("known_floor_xy must be finite (K, 2) metres and known_floor_radius_m >= 0")
+        lo = np.minimum(lo, known_xy.min(0) - known_floor_radius_m)
+        hi = np.maximum(hi, known_xy.max(0) + known_floor_radius_m)
     origin, height, width = grid_frame(np.asarray(lo), np.asarray(hi), res)
     if height * width > 40_000_000:
         raise ValueError(f"map of {height}x{width} cells is too large: check the mesh scale or the resolution")
@@ -167,12 +185,15 @@ def compute_map(vertices: np.ndarray, faces: np.ndarray, params: MapParams, floo
                            origin[0], origin[1], res, height, width)
     obstacles = band[::-1]  # to row 0 = top
     has_floor = floor_support(vertices, faces, origin, height, width, res, floor_z, params)
-    if params.floor_fill_radius_m > 0:
-        # Scans miss floor patches (occlusion, dark or shiny floors): close holes up to the fill radius.
-        k = int(math.ceil(params.floor_fill_radius_m / res))
-        yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
-        disk = xx * xx + yy * yy <= k * k
-        has_floor = ndimage.binary_closing(has_floor, structure=disk, border_value=0)
+    known = None
+    if known_xy is not None:
+        seeds = np.zeros((height, width), bool)
+        cols = np.floor((known_xy[:, 0] - origin[0]) / res).astype(int)
+        rows = height - 1 - np.floor((known_xy[:, 1] - origin[1]) / res).astype(int)
+        seeds[rows, cols] = True
+        known = ndimage.distance_transform_edt(~seeds) * res <= known_floor_radius_m
+    observed = _fill_floor(has_floor, params)
+    has_floor = observed if known is None else _fill_floor(has_floor | known, params)
     blocked = obstacles | ~has_floor
     dist_m = ndimage.distance_transform_edt(~blocked) * res
     clear = dist_m >= params.agent_radius_m + res / math.sqrt(2.0)
@@ -182,7 +203,16 @@ def compute_map(vertices: np.ndarray, faces: np.ndarray, params: MapParams, floo
     else:
         sizes = np.bincount(labels.ravel())[1:]
         free = labels == (1 + int(np.argmax(sizes)))
-    return MapResult(TraversableMap(free, res, origin), obstacles, has_floor, clear, floor_z)
+    return MapResult(TraversableMap(free, res, origin), obstacles, has_floor, clear, floor_z, known, observed)
+
+
+def _fill_floor(has_floor: np.ndarray, params: MapParams) -> np.ndarray:
+    """Scans miss floor patches (occlusion, dark or shiny floors): close holes up to the fill radius."""
+    if params.floor_fill_radius_m <= 0:
+        return has_floor
+    k = int(math.ceil(params.floor_fill_radius_m / params.resolution_m))
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    return ndimage.binary_closing(has_floor, structure=xx * xx + yy * yy <= k * k, border_value=0)
 
 
 def free_area_in(tmap: TraversableMap, x0: float, y0: float, x1: float, y1: float) -> float:

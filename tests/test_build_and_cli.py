@@ -193,7 +193,8 @@ def test_summary_table_counts_failures():
     assert "1/2 scenes complete" in table and "exit 1" in table
 
 
-COMMANDS = ["dataset", "recipes", "scenes", "verify", "import-7scenes", "export", "qa", "relocalise", "bench", "test"]
+COMMANDS = ["dataset", "recipes", "scenes", "verify", "import-7scenes", "export", "real-scene", "qa", "relocalise", "bench",
+            "test"]
 
 
 def test_every_command_has_help():

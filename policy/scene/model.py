@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -105,49 +105,64 @@ def _prepared(frame: Frame, intr: Intrinsics, config: FusionConfig) -> np.ndarra
 def fuse(frames: list[Frame], intr: Intrinsics, config: FusionConfig | None = None):
     """Integrate posed RGB-D frames into an Open3D VoxelBlockGrid; returns (grid, frame names used).
 
-    Two passes: the first collects the voxel blocks the frames touch, so the
-    grid (whose block storage Open3D allocates up front) is sized to the
-    scene and not to a guess. Frames with a non-finite pose or no valid depth
-    in range are skipped. (Open3D 0.20's legacy ScalableTSDFVolume integrates
-    nothing on this stack, hence the tensor API.)
+    ``fuse_frames`` over frames already in memory.
+    """
+    frames = list(frames)
+    return fuse_frames(frames.__getitem__, len(frames), intr, config)
+
+
+def fuse_frames(load: Callable[[int], Frame], count: int, intr: Intrinsics, config: FusionConfig | None = None,
+                progress: Callable[[Iterable[int]], Iterable[int]] | None = None):
+    """Integrate the ``count`` posed RGB-D frames ``load(0) .. load(count - 1)`` into an Open3D VoxelBlockGrid;
+    returns (grid, frame names used).
+
+    Two passes, each loading one frame at a time (a long real sequence need not fit in memory): the first
+    collects the voxel blocks the frames touch, so the grid (whose block storage Open3D allocates up front)
+    is sized to the scene and not to a guess; the second integrates. Frames with a non-finite pose or no
+    valid depth in range (0 is invalid) are skipped. ``progress`` wraps each pass's range of indices (e.g.
+    tqdm). (Open3D 0.20's legacy ScalableTSDFVolume integrates nothing on this stack, hence the tensor API.)
     """
     import open3d as o3d
     import open3d.core as o3c
 
     config = config or FusionConfig()
+    wrap = progress or (lambda it: it)
     cpu = o3c.Device("CPU:0")
     K = open3d_K(intr)
     mult = config.truncation / config.voxel_size
-    kept: list[tuple[Frame, np.ndarray]] = []
-    for frame in frames:
-        depth = _prepared(frame, intr, config)
-        if depth is not None:
-            kept.append((frame, depth))
-    if not kept:
-        return None, []
 
     def grid(attrs: tuple[str, ...], channels: tuple[int, ...], blocks: int):
         return o3d.t.geometry.VoxelBlockGrid(
             attr_names=attrs, attr_dtypes=tuple(o3c.float32 for _ in attrs), attr_channels=channels,
             voxel_size=config.voxel_size, block_resolution=config.block_resolution, block_count=blocks, device=cpu)
 
+    def prepared(i: int):
+        frame = load(i)
+        depth = _prepared(frame, intr, config)
+        if depth is None:
+            return frame, None, None
+        extrinsic = o3c.Tensor(invert_pose(frame.world_from_cam), o3c.float64)
+        return frame, o3d.t.geometry.Image(o3c.Tensor(depth)), extrinsic
+
     probe = grid(("tsdf", "weight"), (1, 1), 16)
-    coords = []
-    images = []
-    for frame, depth in kept:
-        d = o3d.t.geometry.Image(o3c.Tensor(depth))
-        ext = o3c.Tensor(invert_pose(frame.world_from_cam), o3c.float64)
-        blocks = probe.compute_unique_block_coordinates(d, K, ext, depth_scale=1.0, depth_max=config.depth_max,
-                                                        trunc_voxel_multiplier=mult)
-        coords.append(blocks.numpy())
-        images.append((d, ext))
-    n_blocks = len(np.unique(np.concatenate(coords), axis=0))
+    coords: dict[int, np.ndarray] = {}
+    for i in wrap(range(count)):
+        _, d, ext = prepared(i)
+        if d is not None:
+            coords[i] = probe.compute_unique_block_coordinates(d, K, ext, depth_scale=1.0, depth_max=config.depth_max,
+                                                               trunc_voxel_multiplier=mult).numpy()
+    if not coords:
+        return None, []
+    n_blocks = len(np.unique(np.concatenate(list(coords.values())), axis=0))
     vbg = grid(("tsdf", "weight", "color"), (1, 1, 3), max(1024, int(1.25 * n_blocks)))
-    for (frame, _), (d, ext), blocks in zip(kept, images, coords):
+    used = []
+    for i in wrap(sorted(coords)):
+        frame, d, ext = prepared(i)
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.color, dtype=np.float32) / 255.0))
-        vbg.integrate(o3c.Tensor(blocks), d, color, K, ext, depth_scale=1.0, depth_max=config.depth_max,
+        vbg.integrate(o3c.Tensor(coords[i]), d, color, K, ext, depth_scale=1.0, depth_max=config.depth_max,
                       trunc_voxel_multiplier=mult)
-    return vbg, [f.name for f, _ in kept]
+        used.append(frame.name)
+    return vbg, used
 
 
 def _canonical_order(rows: np.ndarray, key: np.ndarray) -> np.ndarray:
