@@ -61,12 +61,19 @@ def run() -> dict:
     shipped = _rule_setting(test["settings"]["rules"], SHIPPED)
     choice = val.get("grid_choice")
     chosen = {k: choice["chosen"][k] for k in GRID_KEYS} if choice else None
-    put("val_choice_is_shipped_rule", int(chosen == shipped) if chosen else 0,
-        "1: the validation split's grid choice is the shipped rule's setting")
+    put("val_grid_rules_qualifying", int(choice["qualifying"]) if choice else 0,
+        "grid rules whose 5/5 precision has a 95 % Wilson lower bound >= 94 % on val")
     if choice:
+        put("val_choice_is_shipped_rule", int(chosen == shipped),
+            "1: the validation split's grid choice is the shipped rule's setting")
         c = choice["chosen"]["5/5"]["overall"]
         put("val_choice_precision", 100.0 * c["precision"], "% at 5/5 on val (the chosen grid rule)")
         put("val_choice_recall", 100.0 * c["recall"], "% at 5/5 on val (the chosen grid rule)")
+    grid = val["rule_grid"]
+    top = max(grid, key=lambda e: (e["5/5"]["overall"]["precision"] or 0.0, e["5/5"]["overall"]["recall"] or 0.0))
+    put("val_grid_best_precision", 100.0 * top["5/5"]["overall"]["precision"],
+        "% at 5/5 on val, the most precise rule of the grid")
+    put("val_grid_best_precision_recall", 100.0 * top["5/5"]["overall"]["recall"], "% at 5/5 on val, that rule")
     v = val["overall"]["rules"][SHIPPED]["5/5"]
     put("val_shipped_precision", 100.0 * v["precision"] if v["precision"] is not None else None,
         "% at 5/5 on val, the shipped rule")
@@ -80,6 +87,7 @@ def run() -> dict:
             "settings": {"data": str(data), "val_scenes": val["settings"]["scenes"],
                          "test_scenes": test["settings"]["scenes"], "shipped_rule": SHIPPED,
                          "shipped_setting": shipped, "val_grid_choice": choice and {**choice, "chosen": chosen},
+                         "val_grid_most_precise": {k: top[k] for k in GRID_KEYS},
                          "rules": test["settings"]["rules"], "seed": test["settings"]["seed"],
                          "paper": test["settings"]["paper"]},
             "test": {k: v for k, v in test.items() if k not in ("settings", "train_tuning")},
