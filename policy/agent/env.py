@@ -86,8 +86,8 @@ class EnvConfig:
     stop_deg: float = 5.0
     # Which stop rule judges the estimate at those thresholds (policy.camera_uncertainty.stop_rules.STOP_RULES): "paper"
     # (U_cu alone, the paper's), "checked" (plus the reference-overlap check), "ambiguity" (the default, ours:
-    # overlap check, refined U_cu and no other hypothesis explaining the frame as well; 94.7% precision at 5/5
-    # on the acl-synthetic test scenes against the paper rule's 84.8%, benchmarks/results/stop_rule_figure4.json),
+    # overlap check, refined U_cu and no other hypothesis explaining the frame as well; 94.4% precision at 5/5
+    # on rebuilt acl-synthetic test scenes against the paper rule's 85.9%, 90.9% on val: docs/stop_rule.md),
     # "ambiguity-motion" ("ambiguity" on two consecutive frames whose estimates the action explains).
     stop_rule: str = "ambiguity"
     success_cm: float = 5.0  # success of the final estimate against the truth

@@ -172,7 +172,8 @@ CHECKED_RULE = StopRule(min_reference_overlap=CHECKED_ICP.min_reference_overlap)
 # rule with the highest recall at 5/5 whose train precision has a 95% Wilson lower bound >= 94% (the
 # target). Train: 96.6% (366/379) at recall 65.5%, against the paper's rule 84.2% (416/494) at 74.4%.
 # A source-overlap minimum only cost recall there, so it stays 0. Test numbers:
-# benchmarks/results/stop_rule_figure4.json.
+# benchmarks/results/stop_rule_figure4.json (on the rebuilt, lit scenes no grid rule reaches the criterion
+# on val, so this one stays: docs/stop_rule.md).
 AMBIGUITY_RULE = StopRule(min_reference_overlap=0.8, refine=REFINE_ICP, check_rivals=True)
 # The rules by name (policy.agent.env.EnvConfig.stop_rule).
 STOP_RULES = {"paper": PAPER_RULE, "checked": CHECKED_RULE, "ambiguity": AMBIGUITY_RULE}
