@@ -49,6 +49,9 @@ STAGES = "scene,scan,render,model,relocaliser"
 SCENE_ID = "addontiny-train-00"
 # Outputs whose bytes vary between two runs of the command line itself.
 BY_CONTENT = {"scene.blend", "model/mesh.ply", "model/points.ply", "relocaliser/info.json", "manifest.json"}
+# Records of how a run went, not of the scene: make dataset writes the stages' timings (orchestrate.build.BUILD_TIMES),
+# the add-on's jobs do not time their stages.
+RUN_RECORDS = {"build.json"}
 
 
 def _module(name: str):
@@ -132,8 +135,8 @@ def _without_timings(data):
 
 def compare_scene_folders(a: Path, b: Path, tmp: Path) -> list[str]:
     """Differences between two scene folders beyond what two command-line runs differ by."""
-    files_a = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
-    files_b = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
+    files_a = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()} - RUN_RECORDS
+    files_b = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()} - RUN_RECORDS
     problems = [f"only in {a}: {sorted(files_a - files_b)}"] if files_a - files_b else []
     problems += [f"only in {b}: {sorted(files_b - files_a)}"] if files_b - files_a else []
     differing = sorted(f for f in files_a & files_b if fileio.sha256_file(a / f) != fileio.sha256_file(b / f))
@@ -152,8 +155,9 @@ def compare_scene_folders(a: Path, b: Path, tmp: Path) -> list[str]:
     ma, mb = fileio.read_json(a / "manifest.json"), fileio.read_json(b / "manifest.json")
     if {k: v for k, v in ma.items() if k != "files"} != {k: v for k, v in mb.items() if k != "files"}:
         problems.append("manifest.json: different stages or fields")
-    if set(ma["files"]) != set(mb["files"]) or any(ma["files"][f] != mb["files"][f] for f in ma["files"]
-                                                    if f not in BY_CONTENT and f in mb["files"]):
+    listed_a, listed_b = set(ma["files"]) - RUN_RECORDS, set(mb["files"]) - RUN_RECORDS
+    if listed_a != listed_b or any(ma["files"][f] != mb["files"][f] for f in listed_a
+                                   if f not in BY_CONTENT and f in listed_b):
         problems.append("manifest.json: different file list or checksums")
     return problems
 

@@ -32,7 +32,7 @@ from aclkit.recipe import recipe_path
 from aclkit.scene_format import is_complete, read_build_failure
 
 STAGES = ("scene", "scan")
-NOT_BYTE_IDENTICAL = {"scene.blend"}
+NOT_BYTE_IDENTICAL = {"scene.blend", "build.json"}  # build.json: the stages' timings, a record of the run
 
 
 def tiny_recipe(tmp_path: Path) -> Path:
