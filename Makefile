@@ -22,6 +22,7 @@ METHODS ?= all
 WORKERS ?=
 STOP_RULE ?= both
 MODE ?=
+REVISITS ?=
 STARTS ?=
 VERSUS_CACHED ?=
 RESULTS ?=
@@ -34,8 +35,10 @@ QUERY ?=
 FOCAL ?=
 CONFIG ?= cpu-small
 FRAMES ?= ../shared/data/7scenes-redkitchen
+REGRESSOR_SCENES ?=
+REGRESSOR_NAME ?=
 
-.PHONY: help install dataset real-scene test bench relocalise forest addon eval train clean-venv
+.PHONY: help install dataset real-scene test bench relocalise forest regressor-encoder addon eval train clean-venv
 
 help:
 	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>] [WORKERS=n] [RAY_ADDRESS=addr]  build a dataset (installs on first use)"
@@ -44,7 +47,8 @@ help:
 	@echo "make bench [BENCH='name ...']                   run benchmarks -> benchmarks/results/*.json"
 	@echo "make relocalise MAP=dir QUERY=dir OUT=dir [FOCAL=px]  adapt the forest to MAP, localise QUERY"
 	@echo "make forest                                     retrain the shipped forest on the acl-synthetic train split"
-	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=both|ambiguity|paper,ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n] [STARTS=n] [SPLIT=val|test] [MODE=cached|live [VERSUS_CACHED=<cached OUT>]] [RESULTS=results/<dataset>]  baselines + policies under each stop rule -> OUT/report.html (+ RESULTS/<mode>/<rule>/summary.json)"
+	@echo "make regressor-encoder [REGRESSOR_SCENES=0] [REGRESSOR_NAME=acl15]  pretrain the regressor's encoder (docs/regressor.md)"
+	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=both|ambiguity|paper,ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n] [STARTS=n] [SPLIT=val|test] [MODE=cached [REVISITS=live|frozen]|live [VERSUS_CACHED=<cached OUT>]] [RESULTS=results/<dataset>]  baselines + policies under each stop rule -> OUT/report.html (+ RESULTS/<mode>/<rule>/summary.json)"
 	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
 	@echo "make train [CONFIG=cpu-small]                   PPO on the policy/configs/<CONFIG>.yaml run -> runs/<name>/ (resumes)"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
@@ -86,11 +90,19 @@ forest: install
 	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train
 	$(PY) -m policy.relocaliser.forest
 
+# The scene-coordinate regressor's encoder (policy/regressor/configs/encoder.yaml; resumes from runs/regressor-<name>/).
+# REGRESSOR_SCENES=0 uses every acl-synthetic train scene whose render stage has run (the shipped encoder: the first 3);
+# give it another REGRESSOR_NAME so the shipped artefact is not overwritten.
+regressor-encoder: install
+	$(VENV)/bin/aclkit dataset --recipe acl-synthetic --out data/acl-synthetic --split train --stages scene,scan,render
+	$(PY) -m policy.regressor.encoder_training --config policy/regressor/configs/encoder.yaml \
+	  $(if $(REGRESSOR_SCENES),--max-scenes $(REGRESSOR_SCENES)) $(if $(REGRESSOR_NAME),--name $(REGRESSOR_NAME))
+
 # STOP_RULE=both (the default): every method under the default rule and the paper's, each into OUT/<rule>/, and
 # OUT/report.html with both side by side; one rule (STOP_RULE=ambiguity) writes into OUT itself.
 # RESULTS=results/<dataset>: also the committed form, RESULTS/<mode>/<rule>/summary.json + report.md (eval/results_summary.py).
 eval: install
-	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES)) $(if $(STARTS),--starts $(STARTS)) $(if $(SPLIT),--split $(SPLIT)) $(if $(MODE),--mode $(MODE)) $(if $(VERSUS_CACHED),--versus-cached $(VERSUS_CACHED)) $(if $(RESULTS),--summary-out $(RESULTS))
+	$(VENV)/bin/aclkit eval --data $(DATA) --methods $(METHODS) $(if $(OUT),--out $(OUT)) $(if $(WORKERS),--workers $(WORKERS)) $(if $(RAY_ADDRESS),--ray-address $(RAY_ADDRESS)) $(if $(STOP_RULE),--stop-rule $(STOP_RULE)) $(if $(SPARSE),--sparse $(SPARSE)) $(if $(SCENES),--scenes $(SCENES)) $(if $(STARTS),--starts $(STARTS)) $(if $(SPLIT),--split $(SPLIT)) $(if $(MODE),--mode $(MODE)) $(if $(REVISITS),--revisits $(REVISITS)) $(if $(VERSUS_CACHED),--versus-cached $(VERSUS_CACHED)) $(if $(RESULTS),--summary-out $(RESULTS))
 
 # The zip bundles a copy of aclkit/, pipeline/, policy/ and the wheels the stages import
 # (blender_addon/build_addon.py says which and why); it installs offline.

@@ -13,6 +13,7 @@ planar z in metres with 0 meaning invalid; poses are (4, 4) float64
 from __future__ import annotations
 
 import contextlib
+import enum
 import hashlib
 import json
 import os
@@ -141,8 +142,20 @@ def write_text(path: Path | str, text: str) -> None:
         f.write(text)
 
 
+class _Dumper(yaml.SafeDumper):
+    """Safe YAML that writes a configuration's enum options (``enum.StrEnum``) as their plain values."""
+
+
+_Dumper.add_multi_representer(enum.Enum, lambda dumper, value: dumper.represent_data(value.value))
+
+
+def yaml_text(data: Any, flow: bool | None = None) -> str:
+    """``data`` as safe YAML, keys in their order; enum options as their values (read back as plain strings)."""
+    return yaml.dump(data, Dumper=_Dumper, sort_keys=False, default_flow_style=flow)
+
+
 def write_yaml(path: Path | str, data: Any) -> None:
-    write_text(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+    write_text(path, yaml_text(data))
 
 
 def write_json(path: Path | str, data: Any) -> None:

@@ -9,6 +9,7 @@ deterministic list of scenes to build.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import types
 import typing
 from dataclasses import dataclass, field
@@ -392,10 +393,11 @@ def _convert(value: Any, tp: Any, where: Path | str, key: str) -> Any:
                 errors.append(e.problem)
         raise FormatError(where, f"key '{key}': {value!r} matches none of {tp}")
     if origin in (list, tuple):
-        if not isinstance(value, list):
+        if not isinstance(value, (list, tuple)):
             raise FormatError(where, f"key '{key}': expected a list, got {type(value).__name__}")
         (item_tp, *_) = typing.get_args(tp) or (Any,)
-        return [_convert(v, item_tp, where, f"{key}[{i}]") for i, v in enumerate(value)]
+        items = [_convert(v, item_tp, where, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
     if origin is dict:
         if not isinstance(value, dict):
             raise FormatError(where, f"key '{key}': expected a mapping, got {type(value).__name__}")
@@ -418,6 +420,11 @@ def _convert(value: Any, tp: Any, where: Path | str, key: str) -> Any:
         if not isinstance(value, str):
             raise FormatError(where, f"key '{key}': expected a string, got {value!r}")
         return value
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):  # an option: one of the enum's values
+        try:
+            return tp(value)
+        except ValueError:
+            raise FormatError(where, f"key '{key}': expected one of {[m.value for m in tp]}, got {value!r}") from None
     raise TypeError(f"recipe field type {tp} is not supported")
 
 
@@ -431,8 +438,10 @@ def from_dict(cls: type, data: dict[str, Any], where: Path | str, prefix: str = 
     kwargs = {k: _convert(v, hints[k], where, prefix + k) for k, v in data.items()}
     try:
         return cls(**kwargs)
-    except TypeError as e:  # a required field is missing
-        raise FormatError(where, f"{prefix or 'recipe'}: {e}") from e
+    except (TypeError, ValueError) as e:  # a required field is missing, or a value out of its range
+        if isinstance(e, FormatError):
+            raise
+        raise FormatError(where, f"{prefix or cls.__name__}: {e}") from e
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

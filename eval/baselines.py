@@ -7,6 +7,10 @@ uncertainty of the current estimate below 5 cm / 5 deg; also checked on the
 start frame) or at the step limit.
 
 * **No-movement**: the relocaliser on the start frame only.
+* **No-movement (SCR)** (``no-movement-scr``): the same with the learned scene-coordinate regressor
+  (``policy.regressor``, docs/regressor.md) instead of the forest: the start frame, rendered at the
+  agent's pose like any observation, is localised by the scene's regressor head (fitted on the scene's
+  basis stream on first use and cached in ``<scene>/.regressor/``); its hypothesis 0 is the answer.
 * **Turn-around**: 12 turns of 30 deg in place; the answer is the estimate of
   the pose with the smallest camera uncertainty among the 13 frames.
 * **Camera-descent (t+1)**: try each action and take the one whose outcome
@@ -54,7 +58,8 @@ import abc
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -62,6 +67,7 @@ import numpy as np
 
 from aclkit.conventions import PlanarPose, planar_from_world_from_cam, wrap_yaw
 from policy.agent.motion import FORWARD, TURN_LEFT, TURN_RIGHT, MotionConfig, execute, path_is_free
+from policy.regressor.settings import HeadFitConfig, LocaliserConfig
 
 ACTIONS = (FORWARD, TURN_LEFT, TURN_RIGHT)
 
@@ -240,6 +246,62 @@ class NoMovement(Policy):
         return None
 
 
+@dataclass(frozen=True)
+class NoMovementSCRConfig:
+    """The regressor No-movement runs with: the encoder file (and its SHA-256, filled in at construction so
+    results made with another encoder get another settings key), the head fit and the query settings."""
+
+    encoder: str = ""  # "" = policy.regressor.localiser.DEFAULT_ENCODER
+    encoder_sha256: str = ""
+    fit: HeadFitConfig = field(default_factory=HeadFitConfig)
+    localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
+
+
+class NoMovementSCR(Policy):
+    """No-movement with the learned scene-coordinate regressor (module docstring)."""
+
+    name = "no-movement-scr"
+
+    def __init__(self, config: NoMovementSCRConfig = NoMovementSCRConfig()):
+        super().__init__()
+        from aclkit import fileio
+        from aclkit.fileio import FormatError
+        from policy.regressor.localiser import DEFAULT_ENCODER
+
+        encoder = Path(config.encoder) if config.encoder else DEFAULT_ENCODER
+        if not encoder.is_file():
+            raise FormatError(encoder, "regressor encoder not found (train it: `make regressor-encoder`)")
+        self._encoder_path = encoder
+        # The path stays as given ("" for the shipped one): the checksum, not where the file lies, is the setting.
+        self.config = dataclasses.replace(config, encoder_sha256=fileio.sha256_file(encoder))
+        self._estimate: np.ndarray | None = None
+        self._n_hypotheses = 0
+
+    def reset(self, env, obs, info):
+        from aclkit.conventions import world_from_cam_planar
+        from policy.agent.env import fast_renderer
+        from policy.regressor.localiser import scene_localiser
+
+        super().reset(env, obs, info)
+        data = current_scene(env, info)
+        c = self.config
+        loc = scene_localiser(data.root, self._encoder_path, c.fit, c.localiser)
+        # The camera's own frame at its (true) pose, as every observation is rendered.
+        frame = fast_renderer(str(data.root), data.intr).render(world_from_cam_planar(true_pose(info)))
+        hyps = loc.localise(frame.color, frame.depth, data.intr, episode_generator(env, self.name))
+        self._estimate = np.asarray(hyps[0].world_from_cam, np.float64) if hyps else None
+        self._n_hypotheses = len(hyps)
+
+    def act(self, obs, info):
+        return None
+
+    def estimate(self, info):
+        return None if self._estimate is None else self._estimate.copy()
+
+    def extra(self):
+        return {"scr_hypotheses": self._n_hypotheses}
+
+
 class RandomPolicy(Policy):
     name = "random"
 
@@ -263,7 +325,12 @@ class TurnAround(Policy):
         return TURN_LEFT if info["step"] < self.config.turns else None
 
     def reported(self, records):
-        # The first frame with the smallest camera uncertainty so far (no estimate anywhere: the last frame).
+        # The frame the stop rule fired on, when it fired: the rule vetted that one, and a frame of smaller U_cu
+        # it refused (a twin room's estimate, under the ambiguity rule) must not replace it. Under the paper's
+        # rule (U_cu alone) that frame is also the least uncertain, so this is the paper's choice there.
+        if records[-1].confident:
+            return len(records) - 1
+        # Else the first frame with the smallest camera uncertainty so far (no estimate anywhere: the last frame).
         c = self.env.config if self.env is not None else None
         stop_deg, stop_cm = (c.stop_deg, c.stop_cm) if c is not None else (5.0, 5.0)
         s = [score(r.cu_deg, r.cu_cm, r.estimate is not None, stop_deg, stop_cm) for r in records]

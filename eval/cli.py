@@ -209,9 +209,9 @@ def _jsonable(obj: Any) -> Any:
 def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--data", default="data/mini", help="dataset folder (default: data/mini)")
     s.add_argument("--methods", default="all",
-                   help="comma list of methods, or 'all' (default): no-movement, turn-around, camera-descent-t1, "
-                        "camera-descent-t2, scene-descent, scene-descent-plan-once, random, markov, active-markov, "
-                        "learned:<name>, learned-sampled:<name>")
+                   help="comma list of methods, or 'all' (default): no-movement, no-movement-scr, turn-around, "
+                        "camera-descent-t1, camera-descent-t2, scene-descent, scene-descent-plan-once, random, markov, "
+                        "active-markov, learned:<name>, learned-sampled:<name>")
     s.add_argument("--out", default=None, help="report folder (default: reports/<date>)")
     s.add_argument("--split", choices=list(SPLITS), default="test",
                    help="the split evaluated (default test: final numbers only; tune on val)")
@@ -223,6 +223,10 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
                         "a private one); OUT must then be on storage every node sees")
     s.add_argument("--mode", choices=["cached", "live"], default="cached",
                    help="perception: the scene's pose lattice (cached, default) or render + localise + ICP (live)")
+    s.add_argument("--revisits", choices=["frozen", "live"], default="frozen",
+                   help="cached mode: a lattice frame read again in an episode gives the lattice's frozen draw "
+                        "again (frozen, default) or is perceived live at the true pose (live: episode lengths "
+                        "then match live mode's, at about live mode's cost for walking methods; docs/results.md)")
     s.add_argument("--max-steps", type=int, default=100, help="step limit (default 100, the paper's)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--stop-rule", default=None,
@@ -262,7 +266,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         rules = parse_stop_rules(args.stop_rule)
         if args.versus_cached and args.mode != "live":
             raise ValueError("--versus-cached compares a live run with a cached one: give --mode live")
-        config = EvalConfig(mode=args.mode, max_steps=args.max_steps, seed=args.seed, workers=args.workers,
+        config = EvalConfig(mode=args.mode, revisits=args.revisits, max_steps=args.max_steps, seed=args.seed,
+                            workers=args.workers,
                             ray_address=args.ray_address, max_starts=args.starts, split=args.split)
         sparse = DEFAULT_SPARSE if args.sparse == "default" else ("" if args.sparse in ("", "none") else args.sparse)
         variants = Path(args.variants) if args.variants else None

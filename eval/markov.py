@@ -17,7 +17,13 @@ greedy expected-entropy reduction). They do not use the relocaliser at all:
   scan ray-cast from that state into the *scene model* (``model/mesh.ply``,
   what the agent knows of the scene): per ray a Gaussian (sigma grows with
   range) mixed with a uniform outlier term, the log-likelihoods summed and
-  tempered (rays of one frame are far from independent).
+  tempered (rays of one frame are far from independent). The scene model
+  has holes where the basis stream never looked (about 10 % of the scan's
+  rays at random poses of acl-synthetic-val-00); a ray that meets no model
+  surface is scored by ``MarkovConfig.unknown`` (``UnknownRays``): by
+  default, the surface lies somewhere beyond the point where the ray leaves
+  the traversable map, at a distance distributed as it is over the rays the
+  model does know. Chosen on the val split (docs/markov.md).
 * **Motion**: turns shift the heading by the turn's bins with the execution
   noise spread over neighbouring bins; a forward step moves each state's
   mass 20 cm along its heading (bilinear over the target cells). The bump
@@ -35,6 +41,7 @@ greedy expected-entropy reduction). They do not use the relocaliser at all:
 
 from __future__ import annotations
 
+import enum
 import functools
 import math
 from dataclasses import dataclass
@@ -45,6 +52,29 @@ from aclkit.conventions import Intrinsics, PlanarPose, world_from_cam_planar
 from aclkit.scene_format import SceneLayout, TraversableMap
 from eval.baselines import ACTIONS, Policy, current_scene, pick, true_pose
 from policy.agent.motion import FORWARD, TURN_LEFT, MotionConfig
+
+
+class UnknownRays(enum.StrEnum):
+    """How a ray that leaves the scene model through a hole (the ray-cast meets nothing) scores a reading."""
+
+    MAX_RANGE = "max-range"  # the no-hit reads as max_range_m: a wall seen through the hole is an outlier
+    UNIFORM = "uniform"  # any reading is equally likely over the sensor's range (unexplored space)
+    IGNORE = "ignore"  # log-likelihood 0, about what a matching ray scores: the hole counts neither way
+    FREE_SPACE = "free-space"  # the surface lies beyond where the ray leaves the traversable map (_free_space)
+
+
+class BumpModel(enum.StrEnum):
+    """P(bump | state) of a forward step."""
+
+    REPRESENTATIVE = "representative"  # the state's representative point decides, yes or no
+    SAMPLED = "sampled"  # the share of steps that collide, drawn over the poses of the state's cell and bin
+
+
+def _as_enum(owner: str, name: str, kind: type[enum.StrEnum], value) -> enum.StrEnum:
+    try:
+        return kind(value)
+    except ValueError:
+        raise ValueError(f"{owner}.{name} must be one of {[m.value for m in kind]}, got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -60,6 +90,9 @@ class MarkovConfig:
     outlier: float = 0.2  # weight of the uniform term (clutter, the model's holes)
     max_range_m: float = 8.0  # no hit / no depth reads as this
     temperature: float = 0.25  # exponent of the scan likelihood (correlated rays)
+    unknown: UnknownRays = UnknownRays.FREE_SPACE  # rays through holes in the scene model (val: docs/markov.md)
+    bump_model: BumpModel = BumpModel.REPRESENTATIVE  # P(bump | state)
+    bump_samples: int = 24  # BumpModel.SAMPLED: steps drawn per state
     inconsistent_weight: float = 0.05  # a bump where the state says free (or the reverse) keeps this much mass
     samples: int = 6  # active: predicted states whose scans form the expectation
     support: float = 1e-4  # active: states below this fraction of the top mass are left out of the expectation
@@ -67,6 +100,11 @@ class MarkovConfig:
     def __post_init__(self) -> None:
         if self.yaw_bins < 4:
             raise ValueError(f"MarkovConfig.yaw_bins must be >= 4, got {self.yaw_bins}")
+        # YAML and the command line give strings: stored as the enums (a typo is an error here, not a silent default)
+        object.__setattr__(self, "unknown", _as_enum("MarkovConfig", "unknown", UnknownRays, self.unknown))
+        object.__setattr__(self, "bump_model", _as_enum("MarkovConfig", "bump_model", BumpModel, self.bump_model))
+        if self.bump_samples < 1:
+            raise ValueError(f"MarkovConfig.bump_samples must be >= 1, got {self.bump_samples}")
         if not self.cell_m > 0 or self.scan_width < 2 or self.samples < 1:
             raise ValueError("MarkovConfig: cell_m must be positive, scan_width >= 2, samples >= 1")
 
@@ -89,6 +127,9 @@ class StateSpace:
     turn_left: object
     turn_right: object
     blocked: np.ndarray  # (S,) bool: a forward step from the state is blocked
+    known: np.ndarray | None = None  # (S, R) bool: the ray hits the map (False: a hole in the scene model)
+    free_depth: np.ndarray | None = None  # (S, R) float32 depth at which the ray leaves the traversable map
+    beyond_free: tuple[np.ndarray, np.ndarray] | None = None  # bin edges, log density of (surface - free_depth)
 
     @property
     def n_states(self) -> int:
@@ -135,7 +176,9 @@ def _yaw_kernel(turn_bins: float, sigma_bins: float, clip_bins: float) -> dict[i
 
 
 def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, motion: MotionConfig,
-                      config: MarkovConfig) -> StateSpace:
+                      config: MarkovConfig, mesh_path: str | None = None) -> StateSpace:
+    """The states of a scene, their expected scans ray-cast into ``mesh_path`` (default: the scene model, what
+    the agent knows; ``eval.markov_diagnosis`` passes the world mesh for its oracle-map ablation) and the motion."""
     import open3d as o3d
     from scipy.sparse import coo_matrix, identity
 
@@ -151,10 +194,11 @@ def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, mo
     cols = np.arange(small.width)
     rays_cam = small.pixel_rays()[row, cols]  # (R, 3), z = 1: ray-cast t is planar depth
     # Expected scans from every state, ray-cast into the scene model.
-    mesh = read_mesh(SceneLayout(scene_dir).scene_model / MESH_NAME)
+    mesh = read_mesh(mesh_path or SceneLayout(scene_dir).scene_model / MESH_NAME)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     expected = np.empty((n_c, n_k, len(cols)), np.float32)
+    known = np.empty((n_c, n_k, len(cols)), bool)
     for k, yaw in enumerate(yaws):
         pose = world_from_cam_planar(PlanarPose(0.0, 0.0, float(yaw)))
         dirs = rays_cam @ pose[:3, :3].T  # (R, 3)
@@ -162,8 +206,11 @@ def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, mo
         rays = np.concatenate([np.repeat(origins[:, None], len(cols), 1),
                                np.broadcast_to(dirs, (n_c, len(cols), 3))], axis=-1).astype(np.float32)
         t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        expected[:, k] = np.where(np.isfinite(t), np.minimum(t, config.max_range_m), config.max_range_m)
+        known[:, k] = np.isfinite(t)
+        expected[:, k] = np.where(known[:, k], np.minimum(t, config.max_range_m), config.max_range_m)
     expected = expected.reshape(n_c * n_k, -1)
+    known = known.reshape(n_c * n_k, -1)
+    free_depth, beyond = _free_space(tmap, positions, yaws, rays_cam, expected, known, config)
     s = n_c * n_k
     # Turns.
     bin_deg = 360.0 / n_k
@@ -209,18 +256,115 @@ def build_state_space(scene_dir: str, tmap: TraversableMap, intr: Intrinsics, mo
     dst_cell[empty, 0] = np.where(own[empty] >= 0, own[empty], c_of[empty])
     wts[empty, 0] = 1.0
     wts /= wts.sum(axis=1, keepdims=True)
-    keep = (~blocked)[:, None] & (wts > 0)
-    src = np.repeat(state[:, None], 4, axis=1)[keep]
-    dst = (dst_cell * n_k + k_of[:, None])[keep]
-    w = wts[keep]
-    move = coo_matrix((w, (src, dst)), shape=(s, s)).tocsr()
-    stay_blocked = identity(s, format="csr").multiply(blocked[:, None]).tocsr()
-    stay_free = identity(s, format="csr").multiply(~blocked[:, None]).tocsr()
     eps = config.inconsistent_weight
-    forward_free = (move + eps * stay_blocked).tocsr()
-    forward_bump = (stay_blocked + eps * stay_free).tocsr()
+    if config.bump_model is BumpModel.REPRESENTATIVE:
+        keep = (~blocked)[:, None] & (wts > 0)
+        src = np.repeat(state[:, None], 4, axis=1)[keep]
+        dst = (dst_cell * n_k + k_of[:, None])[keep]
+        move = coo_matrix((wts[keep], (src, dst)), shape=(s, s)).tocsr()
+        stay_blocked = identity(s, format="csr").multiply(blocked[:, None]).tocsr()
+        stay_free = identity(s, format="csr").multiply(~blocked[:, None]).tocsr()
+        forward_free = (move + eps * stay_blocked).tocsr()
+        forward_bump = (stay_blocked + eps * stay_free).tocsr()
+    else:  # BumpModel.SAMPLED
+        p_block = eps + (1 - 2 * eps) * _bump_probability(tmap, positions, yaws, motion, config)
+        keep = wts > 0
+        src = np.repeat(state[:, None], 4, axis=1)[keep]
+        dst = (dst_cell * n_k + k_of[:, None])[keep]
+        move = coo_matrix((wts[keep], (src, dst)), shape=(s, s)).tocsr()
+        forward_free = move.multiply((1 - p_block)[:, None]).tocsr()
+        forward_bump = identity(s, format="csr").multiply(p_block[:, None]).tocsr()
+        blocked = p_block > 0.5
     return StateSpace(positions, yaws, expected, small, row, cols, forward_free, forward_bump, turn(+1), turn(-1),
-                      blocked)
+                      blocked, known, free_depth, beyond)
+
+
+def _free_space(tmap: TraversableMap, positions: np.ndarray, yaws: np.ndarray, rays_cam: np.ndarray,
+                expected: np.ndarray, known: np.ndarray, config: MarkovConfig):
+    """Where each state's ray leaves the traversable map, and how far beyond that the scene model's surfaces lie.
+
+    The traversable map covers the whole scene, the scene model only what the basis stream saw. A ray through a
+    hole in the model still crosses free floor up to the map's boundary, and the surface it meets lies beyond
+    that: (S, R) ``free_depth`` (depth units, as ``expected``; sphere-traced on the map's distance field) and the
+    density of (surface depth - free depth) over the rays the model does know, as (bin edges, log density),
+    smoothed by the sensor's noise. Both come from what the agent knows (map and model), never the world.
+    """
+    from scipy.ndimage import distance_transform_edt, gaussian_filter1d
+
+    n_c, n_k, n_r = len(positions), len(yaws), len(rays_cam)
+    clearance = distance_transform_edt(tmap.free) * tmap.resolution
+    h, w = tmap.free.shape
+    free_depth = np.empty((n_c, n_k, n_r), np.float32)
+    for k, yaw in enumerate(yaws):
+        dirs = (rays_cam @ world_from_cam_planar(PlanarPose(0.0, 0.0, float(yaw)))[:3, :3].T)[:, :2]  # (R, 2)
+        per_depth = np.linalg.norm(dirs, axis=1)  # planar range per unit of depth
+        unit = dirs / per_depth[:, None]
+        o = np.repeat(positions[:, None, :], n_r, 1).reshape(-1, 2)
+        u = np.broadcast_to(unit, (n_c, n_r, 2)).reshape(-1, 2)
+        t = np.zeros(len(o))
+        live = np.ones(len(o), bool)
+        for _ in range(256):  # sphere tracing: step by the clearance until within a cell of the boundary
+            if not live.any():
+                break
+            rc = tmap.world_to_cell(o[live] + t[live, None] * u[live])
+            inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+            d = np.zeros(len(rc))
+            d[inside] = clearance[rc[inside, 0], rc[inside, 1]]
+            idx = np.flatnonzero(live)
+            done = (d <= tmap.resolution) | (t[idx] >= config.max_range_m)
+            t[idx[~done]] += np.maximum(d[~done] - 0.5 * tmap.resolution, 0.5 * tmap.resolution)
+            live[idx[done]] = False
+        r = np.minimum(t, config.max_range_m).reshape(n_c, n_r)
+        free_depth[:, k] = r / per_depth[None, :]
+    free_depth = free_depth.reshape(n_c * n_k, n_r)
+    edges = np.arange(-1.0, config.max_range_m + 0.05, 0.05)
+    gap = (expected - free_depth)[known]
+    hist = np.histogram(gap, edges)[0].astype(float) if gap.size else np.ones(len(edges) - 1)
+    hist = gaussian_filter1d(hist, config.sigma_m / 0.05, mode="constant")
+    density = hist / max(hist.sum(), 1e-12) / 0.05
+    return free_depth, (edges, np.log(np.maximum(density, 1e-4)))
+
+
+def _bump_probability(tmap: TraversableMap, positions: np.ndarray, yaws: np.ndarray, motion: MotionConfig,
+                      config: MarkovConfig) -> np.ndarray:
+    """(S,) probability that a forward step from a state collides (``policy.agent.motion.execute``'s test).
+
+    A state stands for every pose in its cell and heading bin: a step is drawn ``bump_samples`` times from a
+    free map cell of the cell (jittered within it), a heading uniform in the bin and the action's position
+    noise, with a fixed seed (the state space is deterministic). Deciding from the representative point
+    alone (``BumpModel.REPRESENTATIVE``) gets the bump wrong on 11 % of the forward steps on acl-synthetic-val-00, each
+    costing the truth a factor ``inconsistent_weight`` (docs/markov.md).
+    """
+    rng = np.random.default_rng(0)
+    n_c, n_k, n = len(positions), len(yaws), config.bump_samples
+    rows, cols = np.nonzero(tmap.free)
+    xy = tmap.cell_to_world(np.stack([rows, cols], 1))
+    ox, oy = tmap.origin
+    ij = np.floor((xy - [ox, oy]) / config.cell_m).astype(np.int64)
+    cell_ij = np.floor((positions - [ox, oy]) / config.cell_m).astype(np.int64)
+    lookup = {(int(i), int(j)): c for c, (i, j) in enumerate(cell_ij)}
+    owner = np.array([lookup.get((int(i), int(j)), -1) for i, j in ij])
+    order = np.argsort(owner, kind="stable")
+    owner, xy = owner[order], xy[order]
+    first = np.searchsorted(owner, np.arange(n_c))
+    count = np.searchsorted(owner, np.arange(n_c), side="right") - first
+    count = np.maximum(count, 1)  # every state cell holds its representative free cell
+    step = motion.collision_step_m or tmap.resolution
+    longest = motion.forward_m + 2 * (motion.clip_sigmas or 3.0) * motion.sigma_position_m
+    t = np.linspace(0.0, 1.0, max(1, int(math.ceil(longest / step))) + 1)
+    out = np.empty((n_c, n_k))
+    for k in range(n_k):  # one heading bin at a time: bounded memory on large scenes
+        pick = first[:, None] + (rng.random((n_c, n)) * count[:, None]).astype(np.int64)
+        start = xy[np.minimum(pick, len(xy) - 1)] + (rng.random((n_c, n, 2)) - 0.5) * tmap.resolution
+        yaw = yaws[k] + (rng.random((n_c, n)) - 0.5) * (2 * math.pi / n_k)
+        noise = rng.normal(0.0, 1.0, (n_c, n, 2))
+        if motion.clip_sigmas > 0:
+            noise = np.clip(noise, -motion.clip_sigmas, motion.clip_sigmas)
+        target = start + motion.forward_m * np.stack([-np.sin(yaw), np.cos(yaw)], -1) + noise * motion.sigma_position_m
+        seg = start[..., None, :] + t[:, None] * (target - start)[..., None, :]
+        free = tmap.is_free(seg.reshape(-1, 2)).reshape(n_c, n, len(t)).all(axis=-1)
+        out[:, k] = 1.0 - free.mean(axis=-1)
+    return out.reshape(-1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -235,12 +379,38 @@ def scene_state_space(scene_dir: str, intr: Intrinsics, motion: MotionConfig, co
 # ---------------------------------------------------------------------- the filter
 
 
-def scan_log_likelihood(expected: np.ndarray, scan: np.ndarray, config: MarkovConfig) -> np.ndarray:
-    """(S,) tempered log-likelihood of the observed ``scan`` (R,) under each state's ``expected`` (S, R)."""
+def scan_log_likelihood(expected: np.ndarray, scan: np.ndarray, config: MarkovConfig,
+                        known: np.ndarray | None = None, use: np.ndarray | None = None,
+                        free_depth: np.ndarray | None = None,
+                        beyond_free: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(S,) tempered log-likelihood of the observed ``scan`` (R,) under each state's ``expected`` (S, R).
+
+    ``known`` (S, R): where the state's ray hits the map; elsewhere (a hole in the scene model) the ray's
+    likelihood follows ``config.unknown`` (``UnknownRays.FREE_SPACE`` needs ``free_depth`` (S, R) and
+    ``beyond_free`` from ``_free_space``). ``use`` (R,): only these rays count (the others are unpredictable).
+    """
     sigma = config.sigma_m + config.sigma_per_m * expected
     z = (expected - scan[None, :]) / sigma
     gauss = np.exp(-0.5 * z * z) / (sigma * math.sqrt(2 * math.pi))
     per_ray = np.log((1 - config.outlier) * gauss + config.outlier / config.max_range_m)
+    holes = known is not None and not known.all()
+    if holes and config.unknown is UnknownRays.FREE_SPACE:
+        if free_depth is None or beyond_free is None:
+            raise ValueError("UnknownRays.FREE_SPACE needs the state space's free_depth and beyond_free")
+        edges, log_density = beyond_free
+        rows, cols = np.nonzero(~known)
+        g = scan[cols] - free_depth[rows, cols]
+        b = np.clip(np.searchsorted(edges, g) - 1, 0, len(log_density) - 1)
+        inside = (g >= edges[0]) & (g < edges[-1])
+        dens = np.where(inside, np.exp(log_density[b]), 0.0)
+        per_ray = per_ray.copy()
+        per_ray[rows, cols] = np.log((1 - config.outlier) * dens + config.outlier / config.max_range_m)
+    elif holes and config.unknown is UnknownRays.UNIFORM:
+        per_ray = np.where(known, per_ray, -math.log(config.max_range_m))
+    elif holes and config.unknown is UnknownRays.IGNORE:
+        per_ray = np.where(known, per_ray, 0.0)
+    if use is not None:
+        per_ray = per_ray[:, use]
     return config.temperature * per_ray.sum(axis=1)
 
 
@@ -266,6 +436,7 @@ class MarkovLocalisation(Policy):
         self.name = name or ("active-markov" if config.active else "markov")
         self.space: StateSpace | None = None
         self.belief: np.ndarray | None = None
+        self.loglik: np.ndarray | None = None  # of the last scan, per state
         self._last_action: int | None = None
         self.uses_stop_rule = False  # the protocol runs these to the step limit
 
@@ -278,14 +449,24 @@ class MarkovLocalisation(Policy):
         d = frame.depth[sp.scan_row, sp.scan_cols].astype(np.float64)
         return np.where(d > 0, np.minimum(d, self.config.max_range_m), self.config.max_range_m)
 
+    def _state_space(self, data, motion: MotionConfig) -> StateSpace:
+        return scene_state_space(str(data.root), data.intr, motion, self.config)
+
+    def _initial_prior(self, info) -> np.ndarray:
+        """Uniform: the start pose is unknown (``eval.markov_diagnosis`` starts it at the truth to test tracking)."""
+        return np.full(self.space.n_states, 1.0 / self.space.n_states)
+
     def reset(self, env, obs, info):
         super().reset(env, obs, info)
         self._scene = data = current_scene(env, info)
-        motion = env.config.motion
-        self.space = scene_state_space(str(data.root), data.intr, motion, self.config)
-        prior = np.full(self.space.n_states, 1.0 / self.space.n_states)
-        self.belief = _posterior(prior, scan_log_likelihood(self.space.expected, self._scan(info), self.config))
+        self.space = self._state_space(data, env.config.motion)
+        self.loglik = self._loglik(self._scan(info))
+        self.belief = _posterior(self._initial_prior(info), self.loglik)
         self._last_action = None
+
+    def _loglik(self, scan: np.ndarray) -> np.ndarray:
+        sp = self.space
+        return scan_log_likelihood(sp.expected, scan, self.config, sp.known, None, sp.free_depth, sp.beyond_free)
 
     def _predict(self, belief: np.ndarray, action: int, bumped: bool) -> np.ndarray:
         sp = self.space
@@ -303,7 +484,8 @@ class MarkovLocalisation(Policy):
     def observe(self, obs, info):
         assert self._last_action is not None and self.belief is not None
         prior = self._predict(self.belief, self._last_action, bool(info["collided"]))
-        self.belief = _posterior(prior, scan_log_likelihood(self.space.expected, self._scan(info), self.config))
+        self.loglik = self._loglik(self._scan(info))
+        self.belief = _posterior(prior, self.loglik)
 
     def estimate(self, info):
         return world_from_cam_planar(self.space.pose(int(np.argmax(self.belief))))
@@ -332,6 +514,10 @@ class MarkovLocalisation(Policy):
             prior = bump_pred if bumped else free_pred
             keep = prior >= cfg.support * prior.max()
             post = np.zeros_like(prior)
-            post[keep] = _posterior(prior[keep], scan_log_likelihood(sp.expected[keep], sp.expected[s], cfg))
+            known = None if sp.known is None else sp.known[keep]
+            free = None if sp.free_depth is None else sp.free_depth[keep]
+            use = None if sp.known is None or cfg.unknown is UnknownRays.MAX_RANGE else sp.known[s]
+            post[keep] = _posterior(prior[keep], scan_log_likelihood(sp.expected[keep], sp.expected[s], cfg, known,
+                                                                     use, free, sp.beyond_free))
             h += wgt * entropy(post)
         return h

@@ -2,7 +2,7 @@
 
 Names (``METHODS=`` of ``make eval``):
 
-    no-movement, turn-around, camera-descent-t1, camera-descent-t2, scene-descent,
+    no-movement, no-movement-scr, turn-around, camera-descent-t1, camera-descent-t2, scene-descent,
     scene-descent-plan-once, random, markov, active-markov
                                                 the heuristic baselines (eval.baselines, eval.markov)
     learned:<name>                              an exported PPO policy: policy/artifacts/policy-<name>.zip,
@@ -30,12 +30,13 @@ ARTIFACTS = REPO_ROOT / "policy" / "artifacts"
 LEARNED_PREFIX = "learned:"
 SAMPLED_PREFIX = "learned-sampled:"
 
-BASELINES = ("no-movement", "turn-around", "camera-descent-t1", "camera-descent-t2", "scene-descent",
-             "scene-descent-plan-once", "random", "markov", "active-markov")
+BASELINES = ("no-movement", "no-movement-scr", "turn-around", "camera-descent-t1", "camera-descent-t2",
+             "scene-descent", "scene-descent-plan-once", "random", "markov", "active-markov")
 
 # How each method appears in the tables, in the paper's order, and which table it belongs to.
 LABELS = {
     "no-movement": "No-movement (forest)",
+    "no-movement-scr": "No-movement (SCR)",
     "turn-around": "Turn-around",
     "camera-descent-t1": "Camera-descent (t+1)",
     "camera-descent-t2": "Camera-descent (t+2)",
@@ -47,8 +48,11 @@ LABELS = {
 }
 
 # The paper's numbers on ACL-synthetic (Tables 1, 2 and the sparse-data table of the supplement), for shape only.
-PAPER_FINE = {"no-movement": (9.35, 0.0), "turn-around": (25.00, 12.0), "camera-descent-t1": (61.55, 22.90),
-              "camera-descent-t2": (55.30, 22.60), "scene-descent": (57.65, 18.56), "learned": (83.05, 17.33),
+# "no-movement-scr" stands beside the paper's "No-movement (DSAC)" row (its CNN regressor; ours is our own,
+# docs/regressor.md).
+PAPER_FINE = {"no-movement": (9.35, 0.0), "no-movement-scr": (14.90, 0.0), "turn-around": (25.00, 12.0),
+              "camera-descent-t1": (61.55, 22.90), "camera-descent-t2": (55.30, 22.60), "scene-descent": (57.65, 18.56),
+              "learned": (83.05, 17.33),
               "learned-no-re-no-mcd": (67.65, 17.40), "learned-no-re-no-mwd": (66.40, 16.27),
               "learned-no-re": (72.50, 18.57)}
 PAPER_COARSE = {"markov": (44.70, 100.0), "active-markov": (44.10, 100.0), "learned": (88.75, 17.09)}
@@ -186,6 +190,8 @@ def make_policy(name: str):
         return LearnedPolicy(s.policy_path, name, sampled=s.sampled)
     if name == "no-movement":
         return b.NoMovement()
+    if name == "no-movement-scr":
+        return b.NoMovementSCR()
     if name == "turn-around":
         return b.TurnAround()
     if name == "camera-descent-t1":

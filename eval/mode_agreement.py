@@ -25,7 +25,7 @@ AGREEMENT_FORMAT = "aclkit-live-vs-cached"
 AGREEMENT_VERSION = 1
 AGREEMENT_FILE = "live_vs_cached.json"
 # Protocol settings that may differ between the two runs: how they ran, not what they measured.
-RUN_ONLY_SETTINGS = ("mode", "workers", "ray_address", "chunk_episodes", "max_starts", "split")
+RUN_ONLY_SETTINGS = ("mode", "revisits", "workers", "ray_address", "chunk_episodes", "max_starts", "split")
 
 
 def _mode(res: Results) -> str:

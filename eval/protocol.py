@@ -66,6 +66,9 @@ class EvalConfig:
     """The protocol's settings, defaults in one place."""
 
     mode: str = "cached"  # the environment's perception: "cached" (pose lattice) or "live" (render + localise + ICP)
+    # cached mode: a lattice frame the episode reads again: "frozen" (the lattice's draw again, the default) or
+    # "live" (perceived live at the true pose: episode lengths then match live mode's; docs/results.md)
+    revisits: str = "frozen"
     max_steps: int = 100  # the paper's step limit
     seed: int = 0
     workers: int = 0  # processes; 0: one per available core; 1: in this process
@@ -79,6 +82,13 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("cached", "live"):
             raise ValueError(f"EvalConfig.mode must be 'cached' or 'live', got {self.mode!r}")
+        from policy.agent.env import Revisits
+
+        try:
+            object.__setattr__(self, "revisits", Revisits(self.revisits))
+        except ValueError:
+            raise ValueError(f"EvalConfig.revisits must be one of {[r.value for r in Revisits]}, "
+                             f"got {self.revisits!r}") from None
         if self.max_steps < 1 or self.chunk_episodes < 1 or self.workers < 0:
             raise ValueError("EvalConfig: max_steps and chunk_episodes must be >= 1, workers >= 0")
         if self.max_starts is not None and self.max_starts < 1:
@@ -95,7 +105,8 @@ def env_config(config: EvalConfig, method: str):
     """The ``EnvConfig`` a method runs with: the protocol's settings, the method's observation settings."""
     from policy.agent.env import EnvConfig, with_overrides
 
-    env = EnvConfig(mode=config.mode, max_steps=config.max_steps, start="test", relocaliser_threads=1,
+    env = EnvConfig(mode=config.mode, revisits=config.revisits, max_steps=config.max_steps, start="test",
+                    relocaliser_threads=1,
                     success_cm=config.thresholds.fine_cm, success_deg=config.thresholds.fine_deg)
     obs = M.observation_config(method)
     if obs is not None:

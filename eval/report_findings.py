@@ -155,6 +155,11 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
         lo = min(d["accuracy"] for d in desc)
         out.append(f"Shape: descent baselines {'all above' if lo > nm['accuracy'] else 'NOT all above'} "
                    f"No-movement ({lo:.2f}% lowest vs {nm['accuracy']:.2f}%).")
+    scr = dense.get("no-movement-scr")  # the paper's "No-movement (DSAC)" row: below the descent baselines too
+    if scr and desc:
+        lo = min(d["accuracy"] for d in desc)
+        out.append(f"Shape: descent baselines {'all above' if lo > scr['accuracy'] else 'NOT all above'} "
+                   f"{label('no-movement-scr')} ({lo:.2f}% lowest vs {scr['accuracy']:.2f}%).")
     headline = headline_learned(list(dense))
     baselines = [r["accuracy"] for m, r in dense.items() if not M.is_learned(m)]
     if headline and baselines:

@@ -15,7 +15,8 @@ copy say so).
 ``summary.json`` (``SUMMARY_FORMAT``, version ``SUMMARY_VERSION``)::
 
     {"format", "version", "dataset", "split": "test", "stream": "dense", "scenes": [ids],
-     "starts_per_scene": n (or {scene: n} when they differ), "stop_rule", "mode", "max_steps", "seed",
+     "starts_per_scene": n (or {scene: n} when they differ), "stop_rule", "mode", "revisits" (cached
+     mode: "frozen" or "live"; null live), "max_steps", "seed",
      "thresholds", "settings_key", "git": {"commit", "dirty"} | null, "date" (UTC),
      "ci95_method": "wilson", "headline_learned": <method id> | null,
      "methods": {<method id>: {"label", "kind", "acts", "headline", "episodes",
@@ -128,7 +129,10 @@ def evaluation_summary(folder: Path, versus: dict[str, Results] | None = None) -
         "format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "dataset": dataset_name(res, run),
         "split": protocol.get("split", "test"),
         "stream": "dense", "scenes": scenes, "starts_per_scene": counts.pop() if len(counts) == 1 else per_scene,
-        "stop_rule": res.stop_rule, "mode": protocol.get("mode"), "max_steps": protocol.get("max_steps"),
+        "stop_rule": res.stop_rule, "mode": protocol.get("mode"),
+        # cached mode's revisits (policy.agent.env.Revisits); runs made before the option existed were frozen
+        "revisits": protocol.get("revisits", "frozen") if protocol.get("mode") == "cached" else None,
+        "max_steps": protocol.get("max_steps"),
         "seed": protocol.get("seed"), "thresholds": protocol.get("thresholds"),
         "settings_key": hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16],
         "git": git_revision(), "date": utc_now(), "ci95_method": CI95_METHOD, "headline_learned": headline,

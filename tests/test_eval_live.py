@@ -128,3 +128,98 @@ def test_versus_cached_needs_live_mode(tmp_path):
     from eval.cli import main
 
     assert main(["--data", str(tmp_path), "--out", str(tmp_path / "o"), "--versus-cached", str(tmp_path)]) == 2
+
+
+# ---------------------------------------------------------------- benchmarks/bench_lattice_fidelity.py
+
+
+def _fidelity():
+    from orchestrate import benchrun
+
+    return benchrun.load("lattice_fidelity")
+
+
+def _fidelity_row(scene: str, **good: bool) -> dict:
+    return {"scene": scene, "offset_m": 0.1, "offset_deg": 5.0,
+            **{k: {"stop": v, "correct": v, "good": v} for k, v in good.items()}}
+
+
+class _FidelityCfg:
+    stop_rule, stop_cm, stop_deg = "ambiguity", 5.0, 5.0
+
+
+def test_lattice_fidelity_counts_agreement_and_the_second_look():
+    """Four poses by hand: live_a succeeds at 1, live_b at 2 of the 3 live_a missed (gain 2/3), the cached
+    mode at 2; every rate and agreement is what counting gives."""
+    from pathlib import Path
+
+    B = _fidelity()
+    r = _fidelity_row
+    rows = [r("s", cached=True, live_a=True, live_b=True, live_node=True),
+            r("s", cached=True, live_a=False, live_b=True, live_node=False),
+            r("s", cached=False, live_a=False, live_b=True, live_node=False),
+            r("s", cached=False, live_a=False, live_b=False, live_node=True)]
+    m = B.summarise(rows, [Path("s")], 4, 1.0, 2.0, _FidelityCfg())["metrics"]
+    assert m["poses"]["value"] == 4
+    assert m["live_a_good_pct"]["value"] == 25.0 and m["live_b_good_pct"]["value"] == 75.0
+    assert m["cached_good_pct"]["value"] == 50.0
+    assert m["agree_live_a_vs_live_b_pct"]["value"] == 50.0
+    assert m["agree_cached_vs_live_node_pct"]["value"] == 50.0
+    assert m["second_look_gain_pct"]["value"] == pytest.approx(66.7)
+    assert m["repeat_given_success_pct"]["value"] == 100.0
+    lo, hi = B.wilson(1, 4)
+    assert 0 < lo < 25 < hi < 100
+
+
+def test_lattice_fidelity_run_is_deterministic(live_scene, monkeypatch):
+    """Three poses twice on the live scene: the same verdicts (seeded poses and RANSAC streams), and the snap
+    offsets within the oracle lattice's cell (0.5 m) and half its heading step."""
+    _, root = live_scene
+    B = _fidelity()
+    monkeypatch.setenv("ACL_BENCH_FIDELITY_SCENES", str(root))
+    monkeypatch.setenv("ACL_BENCH_FIDELITY_POSES", "3")
+    first, second = B.run(), B.run()
+    for name in first["metrics"]:
+        if name != "cpu_s_per_pose":
+            assert first["metrics"][name]["value"] == second["metrics"][name]["value"], name
+    m = first["metrics"]
+    assert 1 <= m["poses"]["value"] <= 3
+    assert 0 <= m["mean_snap_offset_cm"]["value"] <= 100 * 0.5 / math.sqrt(2) + 1
+    assert 0 <= m["mean_snap_offset_deg"]["value"] <= 180.0 / len(uf.read_lattice(root).headings) + 1e-6
+    assert first["settings"]["scenes"] == [root.name]
+
+
+def test_cached_revisits_are_perceived_live_when_asked(live_scene):
+    """A full turn in place comes back to the start's lattice frame. Frozen, the cached mode answers it with
+    the same lattice estimate; with ``Revisits.LIVE`` that revisit (and only revisits) is perceived live: a
+    fresh relocaliser estimate at the true pose, reproducible with the seed. A bad value is refused by name."""
+    from policy.agent.env import ActiveLocalizationEnv, EnvConfig, Revisits
+
+    name, root = live_scene
+    start = uf.read_test_starts(root)[0]
+
+    def turn_around(revisits):
+        env = ActiveLocalizationEnv([root], EnvConfig(start="test", revisits=revisits), sigma_yaw_deg=0.0)
+        obs, info = env.reset(seed=3, options={"scene": name, "start": start})
+        keys, estimates = [info["lattice_index"]], [info["estimate"]]
+        for _ in range(12):  # 12 x 30 deg
+            obs, _, terminated, truncated, info = env.step(1)
+            keys.append(info["lattice_index"])
+            estimates.append(info["estimate"])
+        return env, keys, estimates
+
+    frozen_env, keys, frozen = turn_around(Revisits.FROZEN)
+    assert keys[-1] == keys[0] and frozen_env.live_revisits == 0
+    revisited = [i for i, k in enumerate(keys) if k in keys[:i]]
+    assert revisited and revisited[-1] == 12
+    assert np.allclose(frozen[12], frozen[0], atol=1e-6)  # the same frozen draw (the pose did not move)
+    live_env, live_keys, live = turn_around("live")  # the YAML / CLI spelling
+    assert live_keys == keys and live_env.live_revisits == len(revisited)
+    for i in range(12):
+        if i not in revisited:
+            assert (live[i] is None) == (frozen[i] is None) and (live[i] is None or np.allclose(live[i], frozen[i]))
+    assert live[12] is not None and not np.allclose(live[12], frozen[12], atol=1e-6)  # a live estimate
+    again = turn_around(Revisits.LIVE)[2]
+    assert np.allclose(again[12], live[12])
+    with pytest.raises(ValueError, match="revisits"):
+        EnvConfig(revisits="sometimes")

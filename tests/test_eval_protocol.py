@@ -112,9 +112,17 @@ def test_baselines_on_the_oracle_scene(scene, tmp_path):
 def test_turn_around_answers_with_its_least_uncertain_frame(scene, tmp_path):
     from eval.baselines import TurnAround
 
-    recs = [_step(0, False), _step(1, True, cu=3.0), _step(2, True, cu=1.0), _step(3, True, cu=2.0)]
+    import dataclasses
+
+    recs = [_step(0, False), _step(1, True, cu=7.0), _step(2, True, cu=6.0), _step(3, True, cu=8.0)]
     assert TurnAround().reported(recs) == 2
     assert TurnAround().reported([_step(0, False), _step(1, False)]) == 1  # no estimate anywhere: the last
+    # The stop rule fires on the last frame: that frame is the answer, even though an earlier one has a smaller
+    # U_cu (a twin the ambiguity rule refused: U_cu 1 cm, not confident).
+    twin = dataclasses.replace(_step(1, True, cu=1.0), confident=False)
+    fired = _step(2, True, cu=3.0)
+    assert fired.confident and TurnAround().reported([_step(0, False), twin, fired]) == 2
+    assert TurnAround().reported([_step(0, False), twin]) == 1
 
 
 def test_camera_descent_takes_the_action_the_look_ahead_prefers(scene):

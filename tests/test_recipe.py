@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import yaml
 
 from aclkit import recipe as recipes
 from aclkit.fileio import FormatError
+from policy.agent.env import Revisits
 
 
 def test_embedded_recipes_load_and_validate():
@@ -79,3 +82,23 @@ def test_unknown_recipe_name_lists_the_available_ones():
 def test_defaults_fill_in(tmp_path):
     r = recipes.load_recipe(write(tmp_path, {"name": "tiny"}))
     assert r.render.width == 640 and r.map.agent_radius_m == 0.2 and r.scan.keyframe_rotation_deg == 60.0
+
+
+def test_enum_options_load_by_value_and_name_the_key_when_wrong(tmp_path):
+    """A typed option (an enum field, e.g. EnvConfig.revisits) reads from its YAML value; a wrong value is a
+    FormatError naming the file and the key; writing it back gives the plain value."""
+    from aclkit import fileio
+    from aclkit.recipe import from_dict
+
+    path = tmp_path / "options.yaml"
+    assert from_dict(Options, {"revisits": "live"}, path).revisits is Revisits.LIVE
+    with pytest.raises(FormatError, match="revisits") as e:
+        from_dict(Options, {"revisits": "sometimes"}, path)
+    assert str(path) in str(e.value)
+    fileio.write_yaml(path, dataclasses.asdict(Options(Revisits.LIVE)))
+    assert fileio.read_yaml(path) == {"revisits": "live"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:  # the enum test's configuration (module level: its annotation must resolve)
+    revisits: Revisits = Revisits.FROZEN

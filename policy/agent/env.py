@@ -45,6 +45,7 @@ result. History (maps, hits, visits) is reset every episode; every random draw
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import math
 from dataclasses import dataclass, field
@@ -74,11 +75,27 @@ FRAME_RULES = {"paper": "paper", "checked": "checked", "ambiguity": "ambiguity",
 STOP_RULES = tuple(FRAME_RULES)
 
 
+class Revisits(enum.StrEnum):
+    """What the cached mode perceives when an episode comes back to a lattice frame (node and heading) it read.
+
+    A lattice frame is one frozen relocaliser draw at the node's pose, so under ``FROZEN`` a view that failed
+    fails on every revisit, while a real camera gets a fresh RANSAC draw and a slightly different view each
+    time (``benchmarks/bench_lattice_fidelity.py``: two live looks at one pose agree on 92 % of val-00's
+    poses, a look at the node's pose and one at the true pose on 86 %). ``LIVE`` perceives a revisit live at
+    the true pose (render, localise, ICP) and keeps the lattice for first visits, whose verdicts match live
+    perception's in rate (36.0 % against 36.5 % correct stops there).
+    """
+
+    FROZEN = "frozen"  # the lattice frame again (the default: training, and the committed cached tables)
+    LIVE = "live"  # a live perception at the true pose (``aclkit eval --revisits live``)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Every setting of the environment, defaults in one place. Metres, degrees, steps."""
 
     mode: str = "cached"  # "live" (render + localise + ICP) or "cached" (the scene's pose lattice)
+    revisits: Revisits = Revisits.FROZEN  # cached mode: a lattice frame read again in the episode (Revisits)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     max_steps: int = 100  # the evaluation limit of the paper (its code trained with 200)
@@ -118,6 +135,11 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"EnvConfig.mode must be one of {MODES}, got {self.mode!r}")
+        try:  # YAML and overrides give a string; stored as the enum
+            object.__setattr__(self, "revisits", Revisits(self.revisits))
+        except ValueError:
+            raise ValueError(f"EnvConfig.revisits must be one of {[r.value for r in Revisits]}, "
+                             f"got {self.revisits!r}") from None
         if self.start not in STARTS:
             raise ValueError(f"EnvConfig.start must be one of {STARTS}, got {self.start!r}")
         if self.icp not in ICP_CONFIGS:
@@ -462,6 +484,8 @@ class ActiveLocalizationEnv(gym.Env):
         self._steps = 0
         self._visits: dict[tuple[int, int], int] = {}
         self._perception_rng = np.random.default_rng(0)  # replaced at every reset
+        self._lattice_read: set[tuple[int, int]] = set()  # cached mode: the lattice frames read this episode
+        self.live_revisits = 0  # cached mode, Revisits.LIVE: revisits perceived live (all episodes)
 
     # ------------------------------------------------------------------ helpers
 
@@ -469,6 +493,13 @@ class ActiveLocalizationEnv(gym.Env):
         assert self._scene is not None
         if self.config.mode == "live":
             return perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+        key = scene_lattice(str(self._scene.root)).nearest(pose.x, pose.y, pose.yaw)
+        if self.config.revisits is Revisits.LIVE and key in self._lattice_read:
+            self.live_revisits += 1
+            p = perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+            p.lattice_index = key
+            return p
+        self._lattice_read.add(key)
         return perceive_cached(self._scene, self.config, pose)
 
     def _confident(self, p: Perception) -> bool:
@@ -569,10 +600,12 @@ class ActiveLocalizationEnv(gym.Env):
             pose = start if isinstance(start, PlanarPose) else PlanarPose(*(float(v) for v in start))
             if not data.tmap.is_free(np.array([[pose.x, pose.y]]))[0]:
                 raise ValueError(f"reset options: start {pose} is not on a free cell of {data.scene_id}")
+            self._lattice_read = set()
             perception = self._perceive(pose)
         else:
             for _ in range(self.config.start_retries + 1):
                 pose = self._draw_start(data)
+                self._lattice_read = set()  # a start drawn again begins another episode
                 perception = self._perceive(pose)
                 if not self._confident(perception):
                     break

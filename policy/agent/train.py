@@ -497,9 +497,7 @@ def export_policy(sb3_policy, cfg: TrainConfig, path: Path | str, meta: dict[str
 
 
 def _yaml_text(data: dict[str, Any]) -> str:
-    import yaml
-
-    return yaml.safe_dump(data, sort_keys=False)
+    return fileio.yaml_text(data, flow=False)
 
 
 class TrainedPolicy:
