@@ -428,6 +428,18 @@ def _convert(value: Any, tp: Any, where: Path | str, key: str) -> Any:
     raise TypeError(f"recipe field type {tp} is not supported")
 
 
+def coerce_option(owner: Any, name: str, kind: type[enum.Enum]) -> None:
+    """Store field ``name`` of the frozen dataclass ``owner`` as a member of the option enum ``kind`` (YAML, the
+    command line and overrides give its value as a string); ValueError naming the class and field otherwise.
+    For a dataclass' ``__post_init__``."""
+    value = getattr(owner, name)
+    try:
+        object.__setattr__(owner, name, kind(value))
+    except ValueError:
+        raise ValueError(f"{type(owner).__name__}.{name} must be one of {[m.value for m in kind]}, "
+                         f"got {value!r}") from None
+
+
 def from_dict(cls: type, data: dict[str, Any], where: Path | str, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from ``data``, rejecting unknown keys and wrong types."""
     hints = typing.get_type_hints(cls)

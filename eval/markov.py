@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aclkit.conventions import Intrinsics, PlanarPose, world_from_cam_planar
+from aclkit.recipe import coerce_option
 from aclkit.scene_format import SceneLayout, TraversableMap
 from eval.baselines import ACTIONS, Policy, current_scene, pick, true_pose
 from policy.agent.motion import FORWARD, TURN_LEFT, MotionConfig
@@ -68,13 +69,6 @@ class BumpModel(enum.StrEnum):
 
     REPRESENTATIVE = "representative"  # the state's representative point decides, yes or no
     SAMPLED = "sampled"  # the share of steps that collide, drawn over the poses of the state's cell and bin
-
-
-def _as_enum(owner: str, name: str, kind: type[enum.StrEnum], value) -> enum.StrEnum:
-    try:
-        return kind(value)
-    except ValueError:
-        raise ValueError(f"{owner}.{name} must be one of {[m.value for m in kind]}, got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -101,8 +95,8 @@ class MarkovConfig:
         if self.yaw_bins < 4:
             raise ValueError(f"MarkovConfig.yaw_bins must be >= 4, got {self.yaw_bins}")
         # YAML and the command line give strings: stored as the enums (a typo is an error here, not a silent default)
-        object.__setattr__(self, "unknown", _as_enum("MarkovConfig", "unknown", UnknownRays, self.unknown))
-        object.__setattr__(self, "bump_model", _as_enum("MarkovConfig", "bump_model", BumpModel, self.bump_model))
+        coerce_option(self, "unknown", UnknownRays)
+        coerce_option(self, "bump_model", BumpModel)
         if self.bump_samples < 1:
             raise ValueError(f"MarkovConfig.bump_samples must be >= 1, got {self.bump_samples}")
         if not self.cell_m > 0 or self.scan_width < 2 or self.samples < 1:

@@ -39,6 +39,7 @@ import numpy as np
 
 from aclkit import fileio
 from aclkit.conventions import PlanarPose, world_from_cam_planar
+from aclkit.recipe import coerce_option
 from aclkit.scene_format import SceneLayout
 from eval.markov import BumpModel, MarkovConfig, MarkovLocalisation, StateSpace, UnknownRays, build_state_space
 
@@ -67,12 +68,8 @@ class Variant:
     env: dict[str, Any] = field(default_factory=dict)  # EnvConfig / motion fields replaced
 
     def __post_init__(self) -> None:
-        for name, kind in (("map", MapSource), ("init", InitialBelief)):
-            try:
-                object.__setattr__(self, name, kind(getattr(self, name)))
-            except ValueError:
-                raise ValueError(f"variant {self.name!r}: {name} must be one of {[m.value for m in kind]}, "
-                                 f"got {getattr(self, name)!r}") from None
+        coerce_option(self, "map", MapSource)
+        coerce_option(self, "init", InitialBelief)
         self.markov_config(False)  # a MarkovConfig field of the wrong value fails here, before any episode
 
     def markov_config(self, active: bool) -> MarkovConfig:
@@ -313,11 +310,11 @@ def classify_map_rays(scene_dir: Path, poses: int, config: MarkovConfig = Markov
     import open3d as o3d
 
     from aclkit.scene_format import read_intrinsics, read_traversable_map
+    from policy.agent.motion import MotionConfig
 
     layout = SceneLayout(scene_dir)
     tmap = read_traversable_map(layout.traversable_map)
     intr = read_intrinsics(layout.stream(fileio.read_json(layout.scan_plan)["stream"]) / "intrinsics.yaml")
-    from policy.agent.motion import MotionConfig
 
     sp = _space(str(scene_dir), intr, MotionConfig(), config, MapSource.MODEL)
     rays_cam = sp.scan_intr.pixel_rays()[sp.scan_row, sp.scan_cols]

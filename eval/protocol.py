@@ -82,13 +82,10 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("cached", "live"):
             raise ValueError(f"EvalConfig.mode must be 'cached' or 'live', got {self.mode!r}")
+        from aclkit.recipe import coerce_option
         from policy.agent.env import Revisits
 
-        try:
-            object.__setattr__(self, "revisits", Revisits(self.revisits))
-        except ValueError:
-            raise ValueError(f"EvalConfig.revisits must be one of {[r.value for r in Revisits]}, "
-                             f"got {self.revisits!r}") from None
+        coerce_option(self, "revisits", Revisits)
         if self.max_steps < 1 or self.chunk_episodes < 1 or self.workers < 0:
             raise ValueError("EvalConfig: max_steps and chunk_episodes must be >= 1, workers >= 0")
         if self.max_starts is not None and self.max_starts < 1:

@@ -60,6 +60,7 @@ from aclkit import fileio
 from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, planar_from_world_from_cam, pose_error,
                                 world_from_cam_planar)
 from aclkit.fileio import FormatError
+from aclkit.recipe import coerce_option
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
 from policy.agent.motion import ACTION_NAMES, MotionConfig, execute, motion_bounds, relative_motion
 from policy.agent.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
@@ -80,10 +81,10 @@ class Revisits(enum.StrEnum):
 
     A lattice frame is one frozen relocaliser draw at the node's pose, so under ``FROZEN`` a view that failed
     fails on every revisit, while a real camera gets a fresh RANSAC draw and a slightly different view each
-    time (``benchmarks/bench_lattice_fidelity.py``: two live looks at one pose agree on 92 % of val-00's
-    poses, a look at the node's pose and one at the true pose on 86 %). ``LIVE`` perceives a revisit live at
-    the true pose (render, localise, ICP) and keeps the lattice for first visits, whose verdicts match live
-    perception's in rate (36.0 % against 36.5 % correct stops there).
+    time (``benchmarks/results/lattice_fidelity.json``, val-00..01: two live looks at one pose agree on
+    91.5 % of the poses, a look at the node's pose and one at the true pose on 85.8 %). ``LIVE`` perceives a
+    revisit live at the true pose (render, localise, ICP) and keeps the lattice for first visits, whose
+    verdicts are close to live perception's in rate (28.5 % against 31.5 % correct stops there).
     """
 
     FROZEN = "frozen"  # the lattice frame again (the default: training, and the committed cached tables)
@@ -135,11 +136,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"EnvConfig.mode must be one of {MODES}, got {self.mode!r}")
-        try:  # YAML and overrides give a string; stored as the enum
-            object.__setattr__(self, "revisits", Revisits(self.revisits))
-        except ValueError:
-            raise ValueError(f"EnvConfig.revisits must be one of {[r.value for r in Revisits]}, "
-                             f"got {self.revisits!r}") from None
+        coerce_option(self, "revisits", Revisits)
         if self.start not in STARTS:
             raise ValueError(f"EnvConfig.start must be one of {STARTS}, got {self.start!r}")
         if self.icp not in ICP_CONFIGS:
@@ -401,10 +398,12 @@ def lattice_pose(lattice, node: int, heading: int) -> np.ndarray:
     return world_from_cam_planar(PlanarPose(float(x), float(y), float(lattice.headings[heading])))
 
 
-def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose) -> Perception:
+def perceive_cached(data: SceneData, config: EnvConfig, pose: PlanarPose,
+                    index: tuple[int, int] | None = None) -> Perception:
+    """The lattice frame nearest to ``pose`` (``index``: its (node, heading) when the caller has looked it up)."""
     lattice = scene_lattice(str(data.root))
     true_pose = world_from_cam_planar(pose)
-    node, heading = lattice.nearest(pose.x, pose.y, pose.yaw)
+    node, heading = index if index is not None else lattice.nearest(pose.x, pose.y, pose.yaw)
     n = int(lattice.n_hypotheses[node, heading])
     # Carry the lattice estimate's error over to the true pose (module docstring).
     offset = invert_pose(lattice_pose(lattice, node, heading)) @ true_pose
@@ -493,14 +492,16 @@ class ActiveLocalizationEnv(gym.Env):
         assert self._scene is not None
         if self.config.mode == "live":
             return perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+        if self.config.revisits is Revisits.FROZEN:
+            return perceive_cached(self._scene, self.config, pose)
         key = scene_lattice(str(self._scene.root)).nearest(pose.x, pose.y, pose.yaw)
-        if self.config.revisits is Revisits.LIVE and key in self._lattice_read:
+        if key in self._lattice_read:
             self.live_revisits += 1
             p = perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
             p.lattice_index = key
             return p
         self._lattice_read.add(key)
-        return perceive_cached(self._scene, self.config, pose)
+        return perceive_cached(self._scene, self.config, pose, key)
 
     def _confident(self, p: Perception) -> bool:
         """The per-frame rule's verdict on ``p``."""

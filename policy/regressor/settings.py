@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from aclkit.fileio import FormatError
+from aclkit.recipe import coerce_option
 from policy.relocaliser.ransac import RansacConfig
 
 
@@ -35,15 +36,6 @@ class RobustLoss(enum.StrEnum):
 
     SOFT_CLAMP = "soft-clamp"  # d below tau, sqrt(tau * d) above: outliers pull with a vanishing gradient
     EUCLIDEAN = "euclidean"  # plain d (an L2 norm, not squared)
-
-
-def _enum(owner: object, name: str, kind: type[enum.StrEnum]) -> None:
-    value = getattr(owner, name)
-    try:
-        object.__setattr__(owner, name, kind(value))
-    except ValueError:
-        raise ValueError(f"{type(owner).__name__}.{name} must be one of {[m.value for m in kind]}, "
-                         f"got {value!r}") from None
 
 
 def _need(ok: bool, owner: object, name: str, what: str) -> None:
@@ -74,7 +66,7 @@ class EncoderConfig:
     image_height: int = 240
 
     def __post_init__(self) -> None:
-        _enum(self, "input_mode", InputMode)
+        coerce_option(self, "input_mode", InputMode)
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         _need(len(self.widths) == 4 and min(self.widths) >= 1, self, "widths", "need four positive widths")
         _need(self.res_blocks >= 0, self, "res_blocks", "must be >= 0")
@@ -112,7 +104,7 @@ class LossConfig:
     tau_end_m: float = 0.1
 
     def __post_init__(self) -> None:
-        _enum(self, "kind", RobustLoss)
+        coerce_option(self, "kind", RobustLoss)
         _need(0 < self.tau_end_m <= self.tau_start_m, self, "tau_end_m", "need 0 < tau_end_m <= tau_start_m")
 
     def tau(self, progress: float) -> float:
