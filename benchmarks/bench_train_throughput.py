@@ -14,10 +14,24 @@ baseline and current ``ROUNDS`` times so that a change in the machine's load
 hits both. The ratio of the medians is the result; absolute steps/s on a
 shared 2-core machine move with its load (recorded at the start and end).
 
-Scene: ``ACL_BENCH_SCENE`` if set, else the first acl-synthetic train scene of
-``data/acl-synthetic`` with its uncertainty stage outputs (lattice and test
-starts); the settings record which (its id from scene.yaml and its folder). Which scene it is matters
-little here (no learning is judged), but a scene's mesh size sets the cost of the hit frames' render.
+Scene: ``ACL_BENCH_SCENE`` if set (a scene folder with its uncertainty stage
+outputs: lattice and test starts), else the validation scene
+``data/acl-synthetic/scenes/acl-synthetic-val-00`` (never a test scene); the settings record which (its id
+from scene.yaml and its folder). Which scene it is matters little here (no learning is judged), but a
+scene's mesh size sets the cost of the hit frames' render.
+
+Where the time goes (cProfile of 2048 steps after the warm-up, one torch thread, val-00). Before (6d3d44b,
+load 0.3, 11.4 ms per step): the update 5.9 ms per step (backward 3.1, of which most in the map CNN's
+GroupNorm / max-pool / convolution backward; forward max_pool2d 1.3, conv2d 1.2, group_norm 0.26 over
+rollout and update together), the rollout 5.5 ms (environment step 3.5: the hit frame's depth render 1.46,
+the observation 1.17 with the point hits 0.56; the policy's forward on the 4 observations 1.6). The first
+CNN block's (256, 8, 64, 64) minibatch tensor dominated: torch's GroupNorm, max-pool (with its index
+tensor and zero-filled gradient) and ReLU passed over it ~8 times, costing more than the convolutions.
+After (load 5.7, 7.7 ms per step under the profiler): the update 3.2 ms per step (backward 2.0, forward
+1.15: now mostly oneDNN's channels-last convolutions), the rollout 4.4 ms (environment step 2.9 of which
+the render 1.3 -- the same ray cast, unchanged -- the observation 0.9; the policy's forward 1.15, mostly
+per-op overhead on a 4-sample batch). Rendering the 4 environments' frames in one Dr.Jit launch was
+measured no faster per frame (2.39 against 2.42 ms: the ray cast, not the launch, costs), so it is not done.
 """
 
 from __future__ import annotations
@@ -39,7 +53,7 @@ BASELINE_COMMIT = "2ca1db5"
 CONFIG = "cpu-small"
 STEPS = 4096  # timed environment steps per measurement (4 updates of 1024)
 ROUNDS = 2  # baseline / current alternations
-CANDIDATES = ["data/acl-synthetic/scenes/acl-synthetic-train-*"]
+CANDIDATES = ["data/acl-synthetic/scenes/acl-synthetic-val-00"]  # the default scene (ACL_BENCH_SCENE overrides)
 
 # Run in a subprocess with the tree under test first on sys.path. It uses only what both trees have
 # (load_config, make_env_fn, build_model); a tree with `make_vec_env` builds its environments with it, as its
@@ -91,7 +105,7 @@ print(json.dumps({"steps": int(done), "seconds": wall, "rollout_s": split.rollou
 
 def pick_scene() -> Path:
     return bench_scene(CANDIDATES, ("uncertainty/lattice.npz", "test_starts.txt"),
-                       "acl-synthetic train scene")
+                       "acl-synthetic validation scene")
 
 
 def baseline_tree(where: Path) -> Path:

@@ -177,7 +177,9 @@ class LookAhead:
     2 sigma, and the collision test the environment applies), then the frame at the reached pose is perceived
     as a real step would perceive it: live mode renders, localises (RANSAC from ``rng``) and runs ICP there;
     cached mode reads the lattice entry the environment would serve at that pose (the lattice is
-    deterministic per entry: its only randomness is which entry the noisy pose snaps to). The paper's code
+    deterministic per entry: its only randomness is which entry the noisy pose snaps to), and with
+    ``--revisits live`` perceives an entry already read this episode, by a step or a trial, live as the
+    environment's own step would (``ActiveLocalizationEnv.perceive_at``). The paper's code
     perturbs each trial pose by effectively +-0.1 m (forward) or +-0.1 rad (turns), the size of its action
     noise (a corrected fork: sigma 5 cm clipped at 10 cm, 0.1 rad clipped at 0.2 rad); drawing the trial
     from the environment's own noise model is that perturbation at the size our motion uses (6 deg = 0.105
@@ -205,14 +207,7 @@ class LookAhead:
         return self._perceive(pose)
 
     def _perceive(self, pose: PlanarPose) -> float:
-        from aclkit.conventions import world_from_cam_planar
-        from policy.agent.env import perceive_cached, perceive_live
-
-        c = self.env.config
-        if c.mode == "live":
-            p = perceive_live(self.data, c, world_from_cam_planar(pose), self.rng)
-        else:
-            p = perceive_cached(self.data, c, pose)
+        p = self.env.perceive_at(pose, self.rng)
         return score(p.cu_deg, p.cu_cm, p.estimate is not None, self.stop_deg, self.stop_cm)
 
     def trial(self, pose: PlanarPose, action: int) -> Trial:

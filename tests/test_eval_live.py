@@ -223,3 +223,28 @@ def test_cached_revisits_are_perceived_live_when_asked(live_scene):
     assert np.allclose(again[12], live[12])
     with pytest.raises(ValueError, match="revisits"):
         EnvConfig(revisits="sometimes")
+
+
+def test_look_ahead_trials_read_the_lattice_like_steps_under_live_revisits(live_scene):
+    """Camera descent's look-ahead shares the episode's lattice reads with the steps: frozen, a trial at the
+    start's pose reads the same frozen draw the start did; with ``Revisits.LIVE`` that trial is a revisit
+    (perceived live), and a trial at a frame not yet read reads it, so a second trial there is live too."""
+    from eval.baselines import LookAhead, true_pose
+    from policy.agent.env import ActiveLocalizationEnv, EnvConfig, Revisits
+
+    name, root = live_scene
+    start = uf.read_test_starts(root)[0]
+    counts = {}
+    for revisits in (Revisits.FROZEN, Revisits.LIVE):
+        env = ActiveLocalizationEnv([root], EnvConfig(start="test", revisits=revisits), sigma_yaw_deg=0.0)
+        _, info = env.reset(seed=3, options={"scene": name, "start": start})
+        look = LookAhead(env, info, np.random.default_rng(1), noisy=False)
+        here = true_pose(info)
+        look.score_at(here)  # the start's frame, read by the reset
+        after_start = env.live_revisits
+        turned = look.after(here, 1)
+        look.score_at(turned)  # a frame nobody read yet: read now
+        look.score_at(turned)  # ... and so read again
+        counts[revisits] = (after_start, env.live_revisits)
+    assert counts[Revisits.FROZEN] == (0, 0)
+    assert counts[Revisits.LIVE] == (1, 2)

@@ -231,8 +231,9 @@ def test_the_map_cnn_pools_before_the_relu_with_the_same_values_and_gradients():
     cnn = MapCNN(64, (8, 16, 32, 32, 64, 64), 64, 8)
     x = (torch.randint(0, 256, (6, 3, 64, 64)).float() - 1) / 254
     x[:, :, :20] = -1.0  # off the traversable area: flat regions, where the pooling sees ties
-    torch.testing.assert_close(cnn(x), plain_cnn(cnn, x), rtol=0, atol=0)
-    for a, b in zip(grads(cnn, lambda: (cnn(x) ** 2).sum()), grads(cnn, lambda: (plain_cnn(cnn, x) ** 2).sum())):
+    ref = cnn.forward_reference
+    torch.testing.assert_close(ref(x), plain_cnn(cnn, x), rtol=0, atol=0)
+    for a, b in zip(grads(cnn, lambda: (ref(x) ** 2).sum()), grads(cnn, lambda: (plain_cnn(cnn, x) ** 2).sum())):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     # The parameter names are the conv-norm-ReLU-pool order's, so earlier checkpoints load.
     assert [k for k in cnn.state_dict() if k.startswith("conv.")][:4] == ["conv.0.weight", "conv.0.bias",
@@ -253,3 +254,38 @@ def test_repeated_maps_are_computed_once_with_the_plain_features_and_gradients()
     scale = max(float(b.abs().max()) for b in plain)
     for a, b in zip(fast, plain):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-4 * scale)
+
+
+def test_the_fused_norm_pool_relu_kernels_give_torchs_values_and_gradients():
+    """MapCNN.forward (channels-last convolutions, the numba GroupNorm + max-pool + ReLU kernels) against
+    forward_reference (torch's modules): equal up to float32 rounding (the kernels sum the statistics in
+    float64, torch in float32), ties of flat regions routed alike, also with negative GroupNorm scales."""
+    from policy.agent.network import GroupNormPoolReLU
+
+    torch.manual_seed(0)
+    cnn = MapCNN(64, (8, 16, 32, 32, 64, 64), 64, 8)
+    with torch.no_grad():
+        for m in cnn.modules():
+            if isinstance(m, torch.nn.GroupNorm):
+                m.weight.uniform_(-0.5, 1.5)  # some negative: the max of a negatively scaled window
+                m.bias.uniform_(-0.5, 0.5)
+    x = (torch.randint(0, 256, (6, 3, 64, 64)).float() - 1) / 254
+    x[:, :, :20] = -1.0
+    torch.testing.assert_close(cnn(x), cnn.forward_reference(x), rtol=1e-4, atol=1e-5)
+    fast, plain = grads(cnn, lambda: (cnn(x) ** 2).sum()), grads(cnn, lambda: (cnn.forward_reference(x) ** 2).sum())
+    scale = max(float(b.abs().max()) for b in plain)
+    for a, b in zip(fast, plain):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4 * scale)
+    # One block alone, with the input's gradient, both layouts.
+    norm = torch.nn.GroupNorm(4, 8)
+    with torch.no_grad():
+        norm.weight.uniform_(-1, 1)
+    for fmt in (torch.contiguous_format, torch.channels_last):
+        y = (torch.randn(5, 8, 16, 16) * 3 + 1).contiguous(memory_format=fmt).requires_grad_()
+        out = torch.randn(5, 8, 8, 8)
+        want = torch.relu(torch.nn.functional.max_pool2d(norm(y), 2))
+        got = GroupNormPoolReLU.apply(y, norm.weight, norm.bias, 4, norm.eps)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        for a, b in zip(torch.autograd.grad(got, (y, norm.weight, norm.bias), out),
+                        torch.autograd.grad(want, (y, norm.weight, norm.bias), out)):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)

@@ -300,9 +300,15 @@ def scene_uncertainty_estimator(root: str, intr: Intrinsics, icp: str):
 
 def stop_rule(config: EnvConfig):
     """The per-frame ``StopRule`` of ``config.stop_rule`` at ``stop_cm`` / ``stop_deg``."""
+    return _stop_rule(FRAME_RULES[config.stop_rule], config.stop_cm, config.stop_deg)
+
+
+@functools.lru_cache(maxsize=None)
+def _stop_rule(name: str, cm: float, deg: float):
+    # Built once per setting: the cached mode asks for it at every step.
     from policy.camera_uncertainty.stop_rules import STOP_RULES
 
-    return STOP_RULES[FRAME_RULES[config.stop_rule]].with_thresholds(config.stop_cm, config.stop_deg)
+    return STOP_RULES[name].with_thresholds(cm, deg)
 
 
 def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided: bool, config: EnvConfig) -> bool:
@@ -489,15 +495,22 @@ class ActiveLocalizationEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
 
     def _perceive(self, pose: PlanarPose) -> Perception:
+        return self.perceive_at(pose, self._perception_rng)
+
+    def perceive_at(self, pose: PlanarPose, rng: np.random.Generator) -> Perception:
+        """What the camera perceives at the true ``pose`` in this episode, RANSAC drawn from ``rng``: the step's
+        own perception, and the camera-descent look-ahead's trials (``eval.baselines.LookAhead``, with its own
+        generator), so that under ``Revisits.LIVE`` a trial is a read of the lattice like a step is: a frame
+        already read this episode, by a step or a trial, is perceived live."""
         assert self._scene is not None
         if self.config.mode == "live":
-            return perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+            return perceive_live(self._scene, self.config, world_from_cam_planar(pose), rng)
         if self.config.revisits is Revisits.FROZEN:
             return perceive_cached(self._scene, self.config, pose)
         key = scene_lattice(str(self._scene.root)).nearest(pose.x, pose.y, pose.yaw)
         if key in self._lattice_read:
             self.live_revisits += 1
-            p = perceive_live(self._scene, self.config, world_from_cam_planar(pose), self._perception_rng)
+            p = perceive_live(self._scene, self.config, world_from_cam_planar(pose), rng)
             p.lattice_index = key
             return p
         self._lattice_read.add(key)

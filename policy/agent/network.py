@@ -29,12 +29,25 @@ map cell (turns in place). The shared MLP runs as matrix products on the
 the modules, so checkpoints load as before). The outputs are those of the
 plain network up to float rounding, and so are the gradients (a copied row's
 gradient is the sum of its copies', which autograd adds up).
+
+On the CPU the map CNN runs channels-last (oneDNN's convolutions with these
+few channels are 2-3x faster so on one thread) and each block's GroupNorm,
+2x2 max-pool and ReLU is one numba kernel each way (``GroupNormPoolReLU``):
+torch's three modules passed over the first block's (256, 8, 64, 64)
+minibatch tensor about eight times and cost more than the convolutions.
+Same modules, parameters and checkpoints; the outputs and gradients are
+torch's up to float32 rounding (``MapCNN.forward_reference`` is the plain
+module chain; tests/test_network.py compares them). Profile and numbers:
+``benchmarks/results/train_throughput.json`` and its benchmark's docstring.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba as nb
+import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -120,6 +133,159 @@ def decode_map_tensor(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x < 0.5, torch.full_like(x, -1.0), (x - 1.0) / 254.0)
 
 
+# ------------------------------------------------ the CNN block's GroupNorm, max-pool and ReLU, fused
+# GroupNorm, the 2x2 max-pool and the ReLU after each convolution cost more than the convolutions on one CPU
+# thread (the first block's (256, 8, 64, 64) minibatch tensor: ~60 % of an update's time in torch's kernels,
+# which pass over it ~8 times in forward and backward). These two numba kernels do the same arithmetic in
+# one pass each way, on the channels-last layout the convolutions also run fastest in: the forward computes
+# the group statistics, normalises each 2x2 window, keeps its maximum (the first one on a tie, as max_pool2d)
+# and clamps it at 0; the backward is GroupNorm's gradient with the pooling's sparse output gradient (nonzero
+# at one element per window) folded in. Statistics are accumulated in float64, so the results equal torch's
+# up to float32 rounding (tests/test_network.py).
+
+
+@nb.njit(cache=True, nogil=True)
+def _gn_pool_relu_fwd(x, gamma, beta, groups, eps, out, idx, mean, rstd):
+    n_, h_, w_, c_ = x.shape
+    cg = c_ // groups
+    count = h_ * w_ * cg
+    a = np.empty(c_, np.float32)
+    b = np.empty(c_, np.float32)
+    s1 = np.empty(c_, np.float64)
+    s2 = np.empty(c_, np.float64)
+    for n in range(n_):
+        s1[:] = 0.0
+        s2[:] = 0.0
+        for i in range(h_):
+            for j in range(w_):
+                for c in range(c_):
+                    v = np.float64(x[n, i, j, c])
+                    s1[c] += v
+                    s2[c] += v * v
+        for g in range(groups):
+            t1 = 0.0
+            t2 = 0.0
+            for c in range(g * cg, (g + 1) * cg):
+                t1 += s1[c]
+                t2 += s2[c]
+            mu = t1 / count
+            var = max(t2 / count - mu * mu, 0.0)
+            r = 1.0 / math.sqrt(var + eps)
+            mean[n, g] = mu
+            rstd[n, g] = r
+            for c in range(g * cg, (g + 1) * cg):
+                a[c] = np.float32(gamma[c] * r)
+                b[c] = np.float32(beta[c] - mu * gamma[c] * r)
+        for i in range(h_ // 2):
+            for j in range(w_ // 2):
+                for c in range(c_):
+                    best = x[n, 2 * i, 2 * j, c] * a[c] + b[c]
+                    k = 0
+                    v = x[n, 2 * i, 2 * j + 1, c] * a[c] + b[c]
+                    if v > best:
+                        best = v
+                        k = 1
+                    v = x[n, 2 * i + 1, 2 * j, c] * a[c] + b[c]
+                    if v > best:
+                        best = v
+                        k = 2
+                    v = x[n, 2 * i + 1, 2 * j + 1, c] * a[c] + b[c]
+                    if v > best:
+                        best = v
+                        k = 3
+                    idx[n, i, j, c] = k
+                    out[n, i, j, c] = best if best > 0 else 0.0
+
+
+@nb.njit(cache=True, nogil=True)
+def _gn_pool_relu_bwd(dout, x, idx, out, gamma, groups, mean, rstd, dx, dgamma, dbeta):
+    n_, h_, w_, c_ = x.shape
+    cg = c_ // groups
+    count = h_ * w_ * cg
+    t1 = np.empty(c_, np.float64)
+    t2 = np.empty(c_, np.float64)
+    k1 = np.empty(groups, np.float64)
+    k2 = np.empty(groups, np.float64)
+    A = np.empty(c_, np.float32)
+    Bc = np.empty(c_, np.float32)
+    Cc = np.empty(c_, np.float32)
+    for n in range(n_):
+        t1[:] = 0.0
+        t2[:] = 0.0
+        for i in range(h_ // 2):
+            for j in range(w_ // 2):
+                for c in range(c_):
+                    if out[n, i, j, c] > 0:
+                        d = np.float64(dout[n, i, j, c])
+                        k = idx[n, i, j, c]
+                        xv = x[n, 2 * i + k // 2, 2 * j + k % 2, c]
+                        g = c // cg
+                        t1[c] += d
+                        t2[c] += d * (xv - mean[n, g]) * rstd[n, g]
+        for g in range(groups):
+            u1 = 0.0
+            u2 = 0.0
+            for c in range(g * cg, (g + 1) * cg):
+                u1 += gamma[c] * t1[c]
+                u2 += gamma[c] * t2[c]
+            k1[g] = u1 / count
+            k2[g] = u2 / count
+        for c in range(c_):
+            g = c // cg
+            r = rstd[n, g]
+            dgamma[c] += t2[c]
+            dbeta[c] += t1[c]
+            A[c] = np.float32(r * gamma[c])
+            # dx = r * (gamma dy - k1 - xhat k2) = A dy + x Cc + Bc
+            Cc[c] = np.float32(-r * r * k2[g])
+            Bc[c] = np.float32(-r * k1[g] + r * r * k2[g] * mean[n, g])
+        for i in range(h_ // 2):  # window by window: the dense part, then the pooled element's own term
+            for j in range(w_ // 2):
+                for c in range(c_):
+                    for di in range(2):
+                        for dj in range(2):
+                            dx[n, 2 * i + di, 2 * j + dj, c] = x[n, 2 * i + di, 2 * j + dj, c] * Cc[c] + Bc[c]
+                    if out[n, i, j, c] > 0:
+                        k = idx[n, i, j, c]
+                        dx[n, 2 * i + k // 2, 2 * j + k % 2, c] += A[c] * dout[n, i, j, c]
+
+
+def _nhwc(t: torch.Tensor) -> np.ndarray:
+    """(N, C, H, W) tensor -> (N, H, W, C) contiguous float32 array (no copy for a channels-last tensor)."""
+    return t.detach().permute(0, 2, 3, 1).contiguous().numpy()
+
+
+class GroupNormPoolReLU(torch.autograd.Function):
+    """``relu(max_pool2d(group_norm(x, groups, gamma, beta, eps), 2))`` for an (N, C, H, W) float32 CPU tensor
+    with even H and W; the result is channels-last."""
+
+    @staticmethod
+    def forward(ctx, x, gamma, beta, groups: int, eps: float):
+        xn = _nhwc(x)
+        n, h, w, c = xn.shape
+        out = np.empty((n, h // 2, w // 2, c), np.float32)
+        idx = np.empty((n, h // 2, w // 2, c), np.uint8)  # which of the window's 4 elements is its maximum
+        mean = np.empty((n, groups), np.float64)
+        rstd = np.empty((n, groups), np.float64)
+        _gn_pool_relu_fwd(xn, gamma.detach().numpy(), beta.detach().numpy(), groups, eps, out, idx, mean, rstd)
+        ctx.groups = groups
+        ctx.arrays = (xn, idx, out, mean, rstd)  # what the backward reads (freed with the graph)
+        ctx.save_for_backward(gamma)
+        return torch.from_numpy(out).permute(0, 3, 1, 2)
+
+    @staticmethod
+    def backward(ctx, dout):
+        (gamma,) = ctx.saved_tensors
+        xn, idx, out, mean, rstd = ctx.arrays
+        dx = np.empty_like(xn)
+        dgamma = np.zeros(gamma.shape, np.float64)
+        dbeta = np.zeros(gamma.shape, np.float64)
+        _gn_pool_relu_bwd(_nhwc(dout.float()), xn, idx, out, gamma.detach().numpy(), ctx.groups, mean, rstd, dx,
+                          dgamma, dbeta)
+        return (torch.from_numpy(dx).permute(0, 3, 1, 2), torch.from_numpy(dgamma.astype(np.float32)),
+                torch.from_numpy(dbeta.astype(np.float32)), None, None)
+
+
 class MapCNN(nn.Module):
     def __init__(self, map_size: int, channels: tuple[int, ...], out_features: int, groups: int):
         super().__init__()
@@ -139,6 +305,19 @@ class MapCNN(nn.Module):
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(cin * side * side, out_features), nn.ReLU())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type != "cpu" or x.dtype != torch.float32:
+            return self.forward_reference(x)
+        # Channels-last: oneDNN's convolutions are 2-3x faster so on one thread for these few channels, and
+        # the fused kernels read and write that layout without a copy.
+        x = x.contiguous(memory_format=torch.channels_last)
+        layers = self.conv
+        for i in range(0, len(layers), 4):
+            conv, norm = layers[i], layers[i + 1]
+            x = GroupNormPoolReLU.apply(conv(x), norm.weight, norm.bias, norm.num_groups, norm.eps)
+        return self.fc(x)
+
+    def forward_reference(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward`` with torch's own modules, one after the other (any device)."""
         return self.fc(self.conv(x))
 
     def forward_distinct(self, x: torch.Tensor) -> torch.Tensor:

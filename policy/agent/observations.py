@@ -277,6 +277,9 @@ class PointHitter:
         self.voxel, self.lo = voxel, lo
         self.shape = tuple(int(v) for v in np.ceil((hi - lo) / voxel).astype(np.int64) + 1)
         self.near = np.zeros(self.shape, bool)
+        self._near_flat = self.near.reshape(-1)  # a view: marked below
+        self._top = np.array(self.shape, np.float64) - 1
+        self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.intp)
         if not len(self.points):
             return
         base = np.floor((self.points - lo) / voxel).astype(np.int64)  # (P, 3) voxel of each scene point
@@ -292,11 +295,12 @@ class PointHitter:
 
     def candidates(self, world_points: np.ndarray) -> np.ndarray:
         """(M,) bool: the frame points that may lie within ``radius`` of a scene point (the voxel filter)."""
-        v = np.floor((world_points - self.lo) / self.voxel).astype(np.int64)
-        ok = np.all((v >= 0) & (v < np.array(self.shape)), axis=1)
-        out = np.zeros(len(world_points), bool)
-        out[ok] = self.near[v[ok, 0], v[ok, 1], v[ok, 2]]
-        return out
+        # A point outside the grid is clipped onto its border voxels, which are never marked (the padding puts
+        # their centres more than ``reach`` from every scene point), so clipping gives the in-grid test's answer
+        # with one flat look-up instead of a mask and three fancy indexings.
+        v = np.floor((world_points - self.lo) / self.voxel)
+        np.clip(v, 0, self._top, out=v)
+        return self._near_flat[v.astype(np.intp) @ self._strides]
 
     def __call__(self, world_points: np.ndarray) -> np.ndarray:
         hits = np.zeros(len(self.points), bool)
