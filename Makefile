@@ -34,11 +34,12 @@ MAP ?=
 QUERY ?=
 FOCAL ?=
 CONFIG ?= cpu-small
+ANL_CONFIG ?= anl
 FRAMES ?= ../shared/data/7scenes-redkitchen
 REGRESSOR_SCENES ?=
 REGRESSOR_NAME ?=
 
-.PHONY: help install dataset real-scene test bench relocalise forest regressor-encoder addon eval train clean-venv
+.PHONY: help install dataset real-scene test bench relocalise forest regressor-encoder addon eval train train-anl clean-venv
 
 help:
 	@echo "make dataset [RECIPE=mini] [OUT=data/<recipe>] [WORKERS=n] [RAY_ADDRESS=addr]  build a dataset (installs on first use)"
@@ -51,6 +52,7 @@ help:
 	@echo "make eval [DATA=data/mini] [METHODS=all] [OUT=reports/<date>] [WORKERS=n] [RAY_ADDRESS=addr] [STOP_RULE=both|ambiguity|paper,ambiguity-motion] [SPARSE=default|m1,m2] [SCENES=n] [STARTS=n] [SPLIT=val|test] [MODE=cached [REVISITS=live|frozen]|live [VERSUS_CACHED=<cached OUT>]] [RESULTS=results/<dataset>]  baselines + policies under each stop rule -> OUT/report.html (+ RESULTS/<mode>/<rule>/summary.json)"
 	@echo "make addon                                      build the Blender extension zip -> dist/aclkit-<version>-<platform>.zip"
 	@echo "make train [CONFIG=cpu-small]                   PPO on the policy/configs/<CONFIG>.yaml run -> runs/<name>/ (resumes)"
+	@echo "make train-anl [ANL_CONFIG=anl]                 ANL: PPO on the Markov belief, eval/configs/<ANL_CONFIG>.yaml -> runs/<name>/ (resumes), shipped to policy/artifacts/anl.zip"
 	@echo "make install                                    only the set-up: apt packages, .venv, pins"
 
 install: $(STAMP)
@@ -114,6 +116,12 @@ addon: install
 # rerunning resumes from the newest checkpoint (and skips finished imitation phases).
 train: install
 	$(PY) -m policy.agent.train --config $(CONFIG)
+
+# ANL (eval/anl_train.py, docs/anl.md): PPO on Markov localisation's belief over the train scenes that have their
+# 'model' stage; resumes from runs/<name>/checkpoints/ (each segment stops after wall_clock_limit_s); --ship copies
+# the export to policy/artifacts/anl.zip, the checkpoint `aclkit eval --methods anl` runs.
+train-anl: install
+	$(PY) -m eval.anl_train --config $(ANL_CONFIG) --ship
 
 clean-venv:
 	rm -rf $(VENV)

@@ -73,6 +73,27 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise
 
 
+@contextlib.contextmanager
+def exclusive_lock(path: Path | str) -> Iterator[None]:
+    """Hold an exclusive advisory lock on the file ``path`` (created if missing) while the block runs.
+
+    For work that several processes may start at once and only one should do, such as a per-scene cache
+    (evaluation workers fitting the same regressor head): the others wait, then find the result. POSIX
+    ``flock``: released when the holder exits, even if it is killed; the lock file itself stays (it holds
+    nothing).
+    """
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
 # ------------------------------------------------------------------ temporaries
 
 # The random part tempfile puts in mkstemp / mkdtemp names: 8 of [a-z0-9_].

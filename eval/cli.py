@@ -211,7 +211,7 @@ def add_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument("--methods", default="all",
                    help="comma list of methods, or 'all' (default): no-movement, no-movement-scr, turn-around, "
                         "camera-descent-t1, camera-descent-t2, scene-descent, scene-descent-plan-once, random, markov, "
-                        "active-markov, learned:<name>, learned-sampled:<name>")
+                        "active-markov, anl, learned:<name>, learned-sampled:<name>")
     s.add_argument("--out", default=None, help="report folder (default: reports/<date>)")
     s.add_argument("--split", choices=list(SPLITS), default="test",
                    help="the split evaluated (default test: final numbers only; tune on val)")

@@ -413,12 +413,49 @@ def entropy(belief: np.ndarray) -> float:
     return float(-(p * np.log(p)).sum())
 
 
-def _posterior(prior: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+def posterior(prior: np.ndarray, loglik: np.ndarray) -> np.ndarray:
+    """Bayes' rule on the states: ``prior`` (S,) times exp(``loglik``) (S,), normalised (the prior if nothing is left)."""
     lp = np.log(np.maximum(prior, 1e-300)) + loglik
     lp -= lp.max()
     post = np.exp(lp) * (prior > 0)
     total = post.sum()
     return post / total if total > 0 else prior
+
+
+_posterior = posterior
+
+
+# The filter's steps as functions of the state space, shared by the methods here and the learned policy acting on
+# the same belief (eval.anl).
+
+
+def render_scan(scene_root: str, space: StateSpace, pose: PlanarPose, config: MarkovConfig) -> np.ndarray:
+    """The depth scan (R,) the sensor reads at the true ``pose``: a small frame rendered by the scene's fast
+    renderer, its row through the principal point; no depth (or beyond ``max_range_m``) reads as the maximum."""
+    from policy.agent.env import fast_renderer
+
+    frame = fast_renderer(str(scene_root), space.scan_intr).render(world_from_cam_planar(pose))
+    d = frame.depth[space.scan_row, space.scan_cols].astype(np.float64)
+    return np.where(d > 0, np.minimum(d, config.max_range_m), config.max_range_m)
+
+
+def state_log_likelihood(space: StateSpace, scan: np.ndarray, config: MarkovConfig) -> np.ndarray:
+    """(S,) tempered log-likelihood of ``scan`` under every state of ``space`` (``scan_log_likelihood``)."""
+    return scan_log_likelihood(space.expected, scan, config, space.known, None, space.free_depth, space.beyond_free)
+
+
+def predict_belief(space: StateSpace, belief: np.ndarray, action: int, bumped: bool) -> np.ndarray:
+    """The belief (S,) after ``action``, before its scan: the motion model, conditioned on the bump signal."""
+    if action == FORWARD:
+        m = space.forward_bump if bumped else space.forward_free
+    else:
+        m = space.turn_left if action == TURN_LEFT else space.turn_right
+    out = m.T @ belief
+    total = out.sum()
+    if total <= 0:  # nothing consistent: keep the motion without the bump evidence
+        out = (space.forward_free + space.forward_bump).T @ belief
+        total = out.sum()
+    return out / total
 
 
 class MarkovLocalisation(Policy):
@@ -431,17 +468,13 @@ class MarkovLocalisation(Policy):
         self.space: StateSpace | None = None
         self.belief: np.ndarray | None = None
         self.loglik: np.ndarray | None = None  # of the last scan, per state
+        self.scan: np.ndarray | None = None  # the last scan (R,)
         self._last_action: int | None = None
         self.uses_stop_rule = False  # the protocol runs these to the step limit
 
     # The depth sensor: a small frame rendered at the true pose, its centre row.
     def _scan(self, info) -> np.ndarray:
-        from policy.agent.env import fast_renderer
-
-        sp = self.space
-        frame = fast_renderer(str(self._scene.root), sp.scan_intr).render(world_from_cam_planar(true_pose(info)))
-        d = frame.depth[sp.scan_row, sp.scan_cols].astype(np.float64)
-        return np.where(d > 0, np.minimum(d, self.config.max_range_m), self.config.max_range_m)
+        return render_scan(str(self._scene.root), self.space, true_pose(info), self.config)
 
     def _state_space(self, data, motion: MotionConfig) -> StateSpace:
         return scene_state_space(str(data.root), data.intr, motion, self.config)
@@ -454,31 +487,22 @@ class MarkovLocalisation(Policy):
         super().reset(env, obs, info)
         self._scene = data = current_scene(env, info)
         self.space = self._state_space(data, env.config.motion)
-        self.loglik = self._loglik(self._scan(info))
+        self.scan = self._scan(info)
+        self.loglik = self._loglik(self.scan)
         self.belief = _posterior(self._initial_prior(info), self.loglik)
         self._last_action = None
 
     def _loglik(self, scan: np.ndarray) -> np.ndarray:
-        sp = self.space
-        return scan_log_likelihood(sp.expected, scan, self.config, sp.known, None, sp.free_depth, sp.beyond_free)
+        return state_log_likelihood(self.space, scan, self.config)
 
     def _predict(self, belief: np.ndarray, action: int, bumped: bool) -> np.ndarray:
-        sp = self.space
-        if action == FORWARD:
-            m = sp.forward_bump if bumped else sp.forward_free
-        else:
-            m = sp.turn_left if action == TURN_LEFT else sp.turn_right
-        out = m.T @ belief
-        total = out.sum()
-        if total <= 0:  # nothing consistent: keep the motion without the bump evidence
-            out = (sp.forward_free + sp.forward_bump).T @ belief
-            total = out.sum()
-        return out / total
+        return predict_belief(self.space, belief, action, bumped)
 
     def observe(self, obs, info):
         assert self._last_action is not None and self.belief is not None
         prior = self._predict(self.belief, self._last_action, bool(info["collided"]))
-        self.loglik = self._loglik(self._scan(info))
+        self.scan = self._scan(info)
+        self.loglik = self._loglik(self.scan)
         self.belief = _posterior(prior, self.loglik)
 
     def estimate(self, info):

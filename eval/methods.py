@@ -5,12 +5,14 @@ Names (``METHODS=`` of ``make eval``):
     no-movement, no-movement-scr, turn-around, camera-descent-t1, camera-descent-t2, scene-descent,
     scene-descent-plan-once, random, markov, active-markov
                                                 the heuristic baselines (eval.baselines, eval.markov)
+    anl                                         ANL: a policy trained on the Markov belief (eval.anl), the
+                                                shipped policy/artifacts/anl.zip
     learned:<name>                              an exported PPO policy: policy/artifacts/policy-<name>.zip,
                                                 or learned:<path to a .zip>; its most likely action
     learned-sampled:<name>                      the same policy, actions drawn from its distribution
 
-``all`` expands to every baseline plus every exported policy found in
-``policy/artifacts/``, both ways. A learned policy runs with the observation settings it
+``all`` expands to every baseline (ANL once ``policy/artifacts/anl.zip`` is there) plus every exported
+policy found in ``policy/artifacts/``, both ways. A learned policy runs with the observation settings it
 was trained with; everything else about the environment (motion, stop rule,
 step limit, mode) is the protocol's and the same for every method.
 """
@@ -31,7 +33,9 @@ LEARNED_PREFIX = "learned:"
 SAMPLED_PREFIX = "learned-sampled:"
 
 BASELINES = ("no-movement", "no-movement-scr", "turn-around", "camera-descent-t1", "camera-descent-t2",
-             "scene-descent", "scene-descent-plan-once", "random", "markov", "active-markov")
+             "scene-descent", "scene-descent-plan-once", "random", "markov", "active-markov", "anl")
+# Methods that know nothing of the camera uncertainty: they run to the step limit and answer with their belief's mode.
+STEP_LIMIT_METHODS = ("markov", "active-markov", "anl")
 
 # How each method appears in the tables, in the paper's order, and which table it belongs to.
 LABELS = {
@@ -45,6 +49,7 @@ LABELS = {
     "random": "Random",
     "markov": "Markov Loc.",
     "active-markov": "Active Markov Loc.",
+    "anl": "ANL",
 }
 
 # The paper's numbers on ACL-synthetic (Tables 1, 2 and the sparse-data table of the supplement), for shape only.
@@ -54,8 +59,9 @@ PAPER_FINE = {"no-movement": (9.35, 0.0), "no-movement-scr": (14.90, 0.0), "turn
               "camera-descent-t1": (61.55, 22.90), "camera-descent-t2": (55.30, 22.60), "scene-descent": (57.65, 18.56),
               "learned": (83.05, 17.33),
               "learned-no-re-no-mcd": (67.65, 17.40), "learned-no-re-no-mwd": (66.40, 16.27),
-              "learned-no-re": (72.50, 18.57)}
-PAPER_COARSE = {"markov": (44.70, 100.0), "active-markov": (44.10, 100.0), "learned": (88.75, 17.09)}
+              "learned-no-re": (72.50, 18.57), "anl": (3.25, 100.0)}
+PAPER_COARSE = {"markov": (44.70, 100.0), "active-markov": (44.10, 100.0), "anl": (87.30, 100.0),
+                "learned": (88.75, 17.09)}
 PAPER_SPARSE = {"camera-descent-t1": (55.45, 24.17), "camera-descent-t2": (55.05, 28.15),
                 "scene-descent": (19.90, 6.12), "learned": (82.00, 20.52)}
 
@@ -137,6 +143,13 @@ def exported_policies(folder: Path = ARTIFACTS) -> list[Path]:
     return sorted(folder.glob("policy-*.zip"))
 
 
+def anl_shipped() -> bool:
+    """Whether the ANL checkpoint the method ``anl`` runs (``eval.anl.ARTIFACT``) is there."""
+    from eval.anl import ARTIFACT
+
+    return ARTIFACT.is_file()
+
+
 def expand(names: str | list[str]) -> list[str]:
     """A comma list (or list) of method names with ``all`` expanded; unknown names raise ValueError."""
     items = [n.strip() for n in (names.split(",") if isinstance(names, str) else names) if n.strip()]
@@ -144,8 +157,8 @@ def expand(names: str | list[str]) -> list[str]:
     learned = [prefix + p.stem.removeprefix("policy-") for p in exported_policies()
                for prefix in (LEARNED_PREFIX, SAMPLED_PREFIX)]
     for n in items:
-        if n == "all":
-            out += list(BASELINES) + learned
+        if n == "all":  # ANL once its checkpoint is shipped, like the exported policies
+            out += [b for b in BASELINES if b != "anl" or anl_shipped()] + learned
         elif n == "learned":
             out += learned
         else:
@@ -204,6 +217,10 @@ def make_policy(name: str):
         return b.SceneDescent(b.SceneDescentConfig(replan=False))
     if name == "random":
         return b.RandomPolicy()
+    if name == "anl":
+        from eval.anl import AnlPolicy
+
+        return AnlPolicy()
     from eval.markov import MarkovLocalisation, MarkovConfig
 
     return MarkovLocalisation(MarkovConfig(active=name == "active-markov"), name)
@@ -218,6 +235,10 @@ def describe(name: str) -> dict[str, Any]:
         if s.sampled:  # only then: the argmax policy's settings key stays what it was
             out["sampled"] = True
         return out
+    if name == "anl":  # the checkpoint's checksum and filter settings, without loading the network
+        from eval.anl import describe as describe_anl
+
+        return {**out, **describe_anl()}
     pol = make_policy(name)
     cfg = getattr(pol, "config", None)
     if cfg is not None and dataclasses.is_dataclass(cfg):

@@ -82,7 +82,7 @@ def diagnostics(res: Results, metrics: dict[str, Any]) -> list[str]:
     out = []
     # The relocaliser's start estimates: from any method that answers with it (not the Markov beliefs).
     any_eps = res.episodes.get(("dense", "no-movement")) or next(
-        (eps for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")),
+        (eps for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in M.STEP_LIMIT_METHODS),
         [])
     if any_eps:
         first = [e.steps[0] for e in any_eps]
@@ -108,7 +108,7 @@ def diagnostics(res: Results, metrics: dict[str, Any]) -> list[str]:
     if walls:
         out.append(f"Walls (actions a wall blocked; episodes at the step limit with at least {WALL_LOOP_STEPS} of "
                    f"their last {TAIL_STEPS} actions blocked): " + "; ".join(walls) + ".")
-    stopping = [e for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in ("markov", "active-markov")
+    stopping = [e for (st, m), eps in sorted(res.episodes.items()) if st == "dense" and m not in M.STEP_LIMIT_METHODS
                 for e in eps]
     kinds = false_stop_kinds(stopping)
     if sum(kinds.values()):
@@ -141,7 +141,7 @@ def gap_lines(metrics: dict[str, Any]) -> list[str]:
             p = M.PAPER_COARSE[key][0]
             out.append(f"{label(m)}: {fmt(r['coarse_accuracy'])}% at 20 cm / 90° (paper {p:.2f}%, "
                        f"difference {r['coarse_accuracy'] - p:+.2f} points).")
-    stopping = [r for m, r in dense.items() if m not in ("markov", "active-markov")]
+    stopping = [r for m, r in dense.items() if m not in M.STEP_LIMIT_METHODS]
     if stopping:
         n = sum(r["episodes"] for r in stopping)
         wrong = sum(r["outcomes"]["stopped_wrong"] for r in stopping)

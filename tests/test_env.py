@@ -458,7 +458,7 @@ def test_executed_motion_stays_within_its_bounds():
 
 
 def test_ambiguity_motion_rule_stops_on_two_frames_the_action_explains(toy, tmp_path):
-    from policy.agent.env import motion_confirms
+    from policy.agent.motion import motion_confirms
 
     env = make(toy, stop_rule="ambiguity-motion", **NO_NOISE)
     _, info = env.reset(seed=0, options={"start": (2.0, 1.0, 0.0)})  # heading 0 localises exactly

@@ -207,6 +207,24 @@ def test_the_head_cache_is_reused_and_invalidated(scene, encoder_file):
     assert not any(fileio.TEMPORARY_FILE_RE.match(p.name) for p in path.parent.iterdir())
 
 
+def _fit_in_a_process(scene: str, encoder_file: str, steps: int) -> bool:
+    from policy.regressor.localiser import cached_head, shared_encoder
+
+    encoder, sha = shared_encoder(encoder_file)
+    return cached_head(scene, encoder, sha, dataclasses.replace(FIT, steps=steps))[2]
+
+
+def test_workers_reaching_a_scene_together_fit_its_head_once(scene, encoder_file):
+    """Two processes ask for the same uncached head at once (two evaluation workers): one fits it, the other
+    waits on the cache's lock and reads that file."""
+    import concurrent.futures as cf
+    import multiprocessing
+
+    with cf.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        fitted = list(pool.map(_fit_in_a_process, [str(scene)] * 2, [str(encoder_file)] * 2, [33] * 2))
+    assert sorted(fitted) == [False, True]
+
+
 def test_bad_input_names_the_file_and_field(scene, encoder_file, tmp_path, fitted):
     from policy.regressor.localiser import RegressorLocaliser, cached_head, shared_encoder
 

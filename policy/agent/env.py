@@ -16,7 +16,7 @@ Each step, at the true pose:
   passes its own) and the observation (``policy.agent.observations``). The rule
   ``"ambiguity-motion"`` stops only on the second of two consecutive frames
   that both pass ``"ambiguity"`` and whose estimates the executed action
-  explains (``motion_confirms``): a twin place that registers as well as the
+  explains (``policy.agent.motion.motion_confirms``): a twin place that registers as well as the
   truth rarely keeps doing so after a turn.
 * ``mode="cached"``: the same, with the relocaliser and ICP replaced by the
   scene's pose lattice (``<scene>/uncertainty/lattice.npz``, written by the
@@ -57,12 +57,12 @@ import numpy as np
 from gymnasium import spaces
 
 from aclkit import fileio
-from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, planar_from_world_from_cam, pose_error,
+from aclkit.conventions import (Intrinsics, PlanarPose, invert_pose, pose_error,
                                 world_from_cam_planar)
 from aclkit.fileio import FormatError
 from aclkit.recipe import coerce_option
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
-from policy.agent.motion import ACTION_NAMES, MotionConfig, execute, motion_bounds, relative_motion
+from policy.agent.motion import ACTION_NAMES, MotionConfig, execute, motion_confirms
 from policy.agent.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
                                  observation_space)
 
@@ -309,24 +309,6 @@ def _stop_rule(name: str, cm: float, deg: float):
     from policy.camera_uncertainty.stop_rules import STOP_RULES
 
     return STOP_RULES[name].with_thresholds(cm, deg)
-
-
-def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided: bool, config: EnvConfig) -> bool:
-    """Whether the executed ``action`` explains the step from the estimate ``before`` to the estimate ``after``.
-
-    Both are world_from_cam estimates that passed the per-frame stop rule, so each is trusted to
-    ``stop_cm`` / ``stop_deg``; the action's nominal motion must then agree with theirs to within its noise
-    bound (``policy.agent.motion.motion_bounds``) plus twice those thresholds, in position and in yaw.
-    """
-    try:
-        a, b = planar_from_world_from_cam(before), planar_from_world_from_cam(after)
-    except ValueError:  # an estimate looking straight up or down explains nothing on the plane
-        return False
-    (f0, l0, y0), pos_m, yaw_rad = motion_bounds(action, collided, config.motion)
-    f, left, dyaw = relative_motion(a, b)
-    pos_tol = pos_m + 2.0 * config.stop_cm / 100.0
-    yaw_tol = yaw_rad + 2.0 * math.radians(config.stop_deg)
-    return math.hypot(f - f0, left - l0) <= pos_tol and abs(math.remainder(dyaw - y0, 2.0 * math.pi)) <= yaw_tol
 
 
 @functools.lru_cache(maxsize=None)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aclkit.conventions import PlanarPose
+from aclkit.conventions import PlanarPose, planar_from_world_from_cam
 from aclkit.scene_format import TraversableMap
 
 FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2
@@ -123,3 +123,22 @@ def motion_bounds(action: int, collided: bool, config: MotionConfig) -> tuple[tu
         sign = 1.0 if action == TURN_LEFT else -1.0
         return (0.0, 0.0, math.radians(sign * config.turn_deg)), 0.0, math.radians(bound * config.sigma_yaw_deg)
     raise ValueError(f"action must be 0 (forward), 1 (turn left) or 2 (turn right), got {action!r}")
+
+
+def motion_confirms(before: np.ndarray, after: np.ndarray, action: int, collided: bool, config) -> bool:
+    """Whether the executed ``action`` explains the step from the estimate ``before`` to the estimate ``after``.
+
+    ``config`` is the environment's ``EnvConfig`` (its ``motion``, ``stop_cm`` and ``stop_deg``). Both are
+    world_from_cam estimates that passed the per-frame stop rule, so each is trusted to
+    ``stop_cm`` / ``stop_deg``; the action's nominal motion must then agree with theirs to within its noise
+    bound (``motion_bounds``) plus twice those thresholds, in position and in yaw.
+    """
+    try:
+        a, b = planar_from_world_from_cam(before), planar_from_world_from_cam(after)
+    except ValueError:  # an estimate looking straight up or down explains nothing on the plane
+        return False
+    (f0, l0, y0), pos_m, yaw_rad = motion_bounds(action, collided, config.motion)
+    f, left, dyaw = relative_motion(a, b)
+    pos_tol = pos_m + 2.0 * config.stop_cm / 100.0
+    yaw_tol = yaw_rad + 2.0 * math.radians(config.stop_deg)
+    return math.hypot(f - f0, left - l0) <= pos_tol and abs(math.remainder(dyaw - y0, 2.0 * math.pi)) <= yaw_tol

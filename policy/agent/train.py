@@ -122,15 +122,7 @@ def validate_config(cfg: TrainConfig, where: Path | str) -> TrainConfig:
     need(cfg.device in ("auto", "cpu", "cuda"), "device", "must be 'auto', 'cpu' or 'cuda'")
     need(cfg.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
     need(cfg.torch_threads >= 0, "torch_threads", "must be >= 0")
-    p = cfg.ppo
-    need(p.lr_schedule in ("linear", "constant"), "ppo.lr_schedule", "must be 'linear' or 'constant'")
-    need(p.learning_rate > 0, "ppo.learning_rate", "must be positive")
-    need(p.n_steps >= 2 and p.batch_size >= 2, "ppo.n_steps", "n_steps and batch_size must be >= 2")
-    need((p.n_steps * cfg.n_envs) % p.batch_size == 0, "ppo.batch_size",
-         f"must divide n_steps x n_envs = {p.n_steps * cfg.n_envs}")
-    need(p.n_epochs >= 1, "ppo.n_epochs", "must be >= 1")
-    need(0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1, "ppo.gamma", "gamma in (0, 1], gae_lambda in [0, 1]")
-    need(p.clip_range > 0, "ppo.clip_range", "must be positive")
+    check_ppo(cfg.ppo, cfg.n_envs, need)
     if cfg.teacher is not None:  # the teacher plans on the pose lattice with a per-frame stop rule
         need(cfg.env.mode == "cached", "teacher", "imitation needs env.mode 'cached' (the teacher reads the lattice)")
         need(FRAME_RULES[cfg.env.stop_rule] == cfg.env.stop_rule, "teacher",
@@ -138,17 +130,34 @@ def validate_config(cfg: TrainConfig, where: Path | str) -> TrainConfig:
     return cfg
 
 
-def config_from_dict(data: dict[str, Any], where: Path | str) -> TrainConfig:
-    """Strict: unknown keys and wrong types are errors naming ``where`` and the key."""
+def check_ppo(p: PPOConfig, n_envs: int, need) -> None:
+    """The range checks of a ``ppo:`` block; ``need(ok, key, msg)`` raises naming the key (also ANL's trainer)."""
+    need(p.lr_schedule in ("linear", "constant"), "ppo.lr_schedule", "must be 'linear' or 'constant'")
+    need(p.learning_rate > 0, "ppo.learning_rate", "must be positive")
+    need(p.n_steps >= 2 and p.batch_size >= 2, "ppo.n_steps", "n_steps and batch_size must be >= 2")
+    need((p.n_steps * n_envs) % p.batch_size == 0, "ppo.batch_size",
+         f"must divide n_steps x n_envs = {p.n_steps * n_envs}")
+    need(p.n_epochs >= 1, "ppo.n_epochs", "must be >= 1")
+    need(0 < p.gamma <= 1 and 0 <= p.gae_lambda <= 1, "ppo.gamma", "gamma in (0, 1], gae_lambda in [0, 1]")
+    need(p.clip_range > 0, "ppo.clip_range", "must be positive")
+
+
+def strict_config(cls, data: Any, where: Path | str, what: str):
+    """``cls`` read from ``data``: unknown keys, wrong types and a range check in a dataclass' ``__post_init__``
+    are FormatErrors naming ``where`` and the key; ``what`` names the file's kind when it is not a mapping."""
     if not isinstance(data, dict):
-        raise FormatError(where, "a training configuration must be a mapping")
+        raise FormatError(where, f"{what} must be a mapping")
     try:
-        cfg = from_dict(TrainConfig, data, where)
-    except ValueError as e:  # a range check in a config dataclass' __post_init__
+        return from_dict(cls, data, where)
+    except ValueError as e:
         if isinstance(e, FormatError):
             raise
         raise FormatError(where, str(e)) from e
-    return validate_config(cfg, where)
+
+
+def config_from_dict(data: dict[str, Any], where: Path | str) -> TrainConfig:
+    """Strict: unknown keys and wrong types are errors naming ``where`` and the key."""
+    return validate_config(strict_config(TrainConfig, data, where, "a training configuration"), where)
 
 
 def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
@@ -180,9 +189,9 @@ def load_config(name_or_path: str | Path) -> TrainConfig:
     return config_from_dict(fileio.read_yaml(path), path)
 
 
-def resolve_scenes(patterns: list[str], need_lattice: bool, skip_incomplete: bool = False,
-                   root: Path = REPO_ROOT) -> list[Path]:
-    """Scene folders matching ``patterns`` (sorted, no repeats) that have what the environment reads."""
+def scene_folders(patterns: list[str], root: Path = REPO_ROOT) -> list[Path]:
+    """The folders ``patterns`` (paths or glob patterns, relative to ``root``) name, sorted, without repeats
+    or hidden (``.partial``) folders; a pattern that matches nothing is a FormatError."""
     found: list[Path] = []
     for pat in patterns:
         full = pat if Path(pat).is_absolute() else str(root / pat)
@@ -190,6 +199,13 @@ def resolve_scenes(patterns: list[str], need_lattice: bool, skip_incomplete: boo
         if not matches:
             raise FormatError(full, "no scene folder matches")
         found += [m for m in matches if m.is_dir() and not m.name.startswith(".") and m not in found]
+    return found
+
+
+def resolve_scenes(patterns: list[str], need_lattice: bool, skip_incomplete: bool = False,
+                   root: Path = REPO_ROOT) -> list[Path]:
+    """Scene folders matching ``patterns`` (sorted, no repeats) that have what the environment reads."""
+    found = scene_folders(patterns, root)
     usable, missing = [], []
     for s in found:
         need = [s / "uncertainty" / "camera_driven.npy", s / "uncertainty" / "world_driven.npy"]

@@ -148,6 +148,13 @@ def cached_head(scene_dir: Path | str, encoder: Encoder, encoder_sha256: str, fi
     read_intrinsics(stream / "intrinsics.yaml")  # a clear error before anything is fitted
     checksum = stream_checksum(stream)
     path = head_path(scene_dir, fit, encoder_sha256)
+    # Evaluation workers reach a scene together: one fits, the others wait for its file and read it.
+    with fileio.exclusive_lock(path.with_name(f".{path.stem}.lock")):
+        return _read_or_fit_head(path, stream, checksum, encoder, encoder_sha256, fit, progress)
+
+
+def _read_or_fit_head(path: Path, stream: Path, checksum: str, encoder: Encoder, encoder_sha256: str,
+                      fit: HeadFitConfig, progress: bool) -> tuple[Head, dict[str, Any], bool]:
     if path.is_file():
         try:
             head, meta = load_head(path)
