@@ -39,6 +39,7 @@ from eval.baselines import ACTIONS
 from eval.markov import (StateSpace, posterior, predict_belief, render_scan, scene_state_space,
                          state_log_likelihood)
 from policy.agent.motion import MotionConfig, execute
+from policy.agent.reset_options import reset_scene_index, reset_start
 
 
 @dataclass
@@ -145,26 +146,9 @@ class BeliefEnv(gym.Env):
         # motion noise then follows the same sequence in both environments.
         self.np_random.integers(2 ** 63)
         options = dict(options or {})
-        unknown = set(options) - {"scene", "start"}
-        if unknown:
-            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: scene, start")
-        scene = options.get("scene")
-        if scene is None:
-            index = int(self.np_random.integers(len(self.scenes)))
-        elif isinstance(scene, (int, np.integer)):
-            index = int(scene)
-        else:
-            ids = [s.scene_id for s in self.scenes]
-            if scene not in ids:
-                raise ValueError(f"reset options: scene {scene!r} is not one of {ids}")
-            index = ids.index(scene)
-        self._scene = sc = self.scenes[index]
-        start = options.get("start")
-        if start is not None:
-            pose = start if isinstance(start, PlanarPose) else PlanarPose(*(float(v) for v in start))
-            if not sc.tmap.is_free(np.array([[pose.x, pose.y]]))[0]:
-                raise ValueError(f"reset options: start {pose} is not on a free cell of {sc.scene_id}")
-        else:
+        self._scene = sc = self.scenes[reset_scene_index(options, [s.scene_id for s in self.scenes], self.np_random)]
+        pose = reset_start(options, sc.tmap, sc.scene_id)
+        if pose is None:
             pose = self._draw_start(sc)
         self._pose, self._steps = pose, 0
         self._observer = BeliefObserver(self.config, sc.space, sc.grid, self.max_steps)

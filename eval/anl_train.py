@@ -35,8 +35,8 @@ from aclkit.provenance import utc_now
 from aclkit.recipe import REPO_ROOT, coerce_option
 from eval.anl import ANL_FORMAT, ANL_VERSION, AnlConfig
 from policy.agent.motion import MotionConfig
-from policy.agent.train import (CURVES_FILE, PPOConfig, check_ppo, latest_checkpoint, linear_schedule, log_segment,
-                                scene_folders, strict_config)
+from policy.agent.train import (CURVES_FILE, PPOConfig, check_ppo, device_name, linear_schedule, log_segment,
+                                record_run_config, resume_or_build, scene_folders, strict_config, torch_threads)
 
 log = logging.getLogger("aclkit.eval.anl")
 
@@ -156,15 +156,7 @@ def build_model(cfg: AnlTrainConfig, vec_env, tb_dir: Path | None):
                n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
                ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
                policy_kwargs=policy_kwargs(cfg.anl.network), tensorboard_log=str(tb_dir) if tb_dir else None,
-               seed=cfg.seed, device=_device(cfg.device), verbose=0)
-
-
-def _device(name: str) -> str:
-    if name != Device.AUTO:
-        return str(name)
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
+               seed=cfg.seed, device=device_name(cfg.device), verbose=0)
 
 
 def _deadline_callback(seconds: float, run_dir: Path):
@@ -190,48 +182,27 @@ def _deadline_callback(seconds: float, run_dir: Path):
 def train(cfg: AnlTrainConfig, out_dir: Path | None = None, resume: bool = True, progress: bool = True,
           tensorboard: bool = True) -> dict[str, Any]:
     """Train (or resume) the run ``cfg``; returns a summary (paths, steps, seconds)."""
-    import torch
-
-    threads_before = torch.get_num_threads()
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    try:
+    with torch_threads(cfg.torch_threads):
         return _train(cfg, out_dir, resume, progress, tensorboard)
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def _train(cfg: AnlTrainConfig, out_dir: Path | None, resume: bool, progress: bool,
            tensorboard: bool) -> dict[str, Any]:
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     from policy.agent.train import _callbacks
 
     run_dir = Path(out_dir) if out_dir else (REPO_ROOT / cfg.out_dir / cfg.name)
     run_dir.mkdir(parents=True, exist_ok=True)
-    saved = run_dir / "config.yaml"
-    current = config_to_dict(cfg)
-    if saved.is_file() and resume:
-        before = fileio.read_yaml(saved)
-        free = ("total_timesteps", "wall_clock_limit_s", "description")
-        diff = sorted(k for k in set(before) | set(current) if k not in free and before.get(k) != current.get(k))
-        if diff:
-            raise FormatError(saved, f"the run's configuration differs in {diff}: use another name or out_dir")
-    fileio.write_yaml(saved, current)
+    record_run_config(run_dir, config_to_dict(cfg), resume,
+                      free=("total_timesteps", "wall_clock_limit_s", "description"))
     scenes = resolve_scenes(cfg.scenes)
     log.info("training on %d scene(s): %s", len(scenes), [s.name for s in scenes])
     fns = [make_env_fn(scenes, cfg) for _ in range(cfg.n_envs)]
     vec = SubprocVecEnv(fns, start_method="spawn") if cfg.vec_env == VecEnvKind.SUBPROC else DummyVecEnv(fns)
     tb_dir = run_dir / "tb" if tensorboard else None
-    ckpt = latest_checkpoint(run_dir) if resume else None
     try:
-        if ckpt is not None:
-            log.info("resuming from %s", ckpt)
-            model = PPO.load(ckpt, env=vec, device=_device(cfg.device),
-                             custom_objects={"tensorboard_log": str(tb_dir) if tb_dir else None})
-        else:
-            model = build_model(cfg, vec, tb_dir)
+        model, ckpt = resume_or_build(run_dir, resume, vec, cfg.device, tb_dir, lambda: build_model(cfg, vec, tb_dir))
         start_steps = model.num_timesteps
         remaining = cfg.total_timesteps - start_steps
         started = utc_now()

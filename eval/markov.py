@@ -422,9 +422,6 @@ def posterior(prior: np.ndarray, loglik: np.ndarray) -> np.ndarray:
     return post / total if total > 0 else prior
 
 
-_posterior = posterior
-
-
 # The filter's steps as functions of the state space, shared by the methods here and the learned policy acting on
 # the same belief (eval.anl).
 
@@ -489,7 +486,7 @@ class MarkovLocalisation(Policy):
         self.space = self._state_space(data, env.config.motion)
         self.scan = self._scan(info)
         self.loglik = self._loglik(self.scan)
-        self.belief = _posterior(self._initial_prior(info), self.loglik)
+        self.belief = posterior(self._initial_prior(info), self.loglik)
         self._last_action = None
 
     def _loglik(self, scan: np.ndarray) -> np.ndarray:
@@ -503,7 +500,7 @@ class MarkovLocalisation(Policy):
         prior = self._predict(self.belief, self._last_action, bool(info["collided"]))
         self.scan = self._scan(info)
         self.loglik = self._loglik(self.scan)
-        self.belief = _posterior(prior, self.loglik)
+        self.belief = posterior(prior, self.loglik)
 
     def estimate(self, info):
         return world_from_cam_planar(self.space.pose(int(np.argmax(self.belief))))
@@ -535,7 +532,7 @@ class MarkovLocalisation(Policy):
             known = None if sp.known is None else sp.known[keep]
             free = None if sp.free_depth is None else sp.free_depth[keep]
             use = None if sp.known is None or cfg.unknown is UnknownRays.MAX_RANGE else sp.known[s]
-            post[keep] = _posterior(prior[keep], scan_log_likelihood(sp.expected[keep], sp.expected[s], cfg, known,
+            post[keep] = posterior(prior[keep], scan_log_likelihood(sp.expected[keep], sp.expected[s], cfg, known,
                                                                      use, free, sp.beyond_free))
             h += wgt * entropy(post)
         return h

@@ -63,6 +63,7 @@ from aclkit.fileio import FormatError
 from aclkit.recipe import coerce_option
 from aclkit.scene_format import SceneLayout, TraversableMap, read_intrinsics, read_traversable_map
 from policy.agent.motion import ACTION_NAMES, MotionConfig, execute, motion_confirms
+from policy.agent.reset_options import reset_scene_index, reset_start
 from policy.agent.observations import (CU_MAX, ObservationConfig, Observer, SceneMaps, frame_points,
                                  observation_space)
 
@@ -575,27 +576,12 @@ class ActiveLocalizationEnv(gym.Env):
         # and the cached mode, so the same actions from the same start give the same true trajectory.
         self._perception_rng = np.random.default_rng(int(self.np_random.integers(2 ** 63)))
         options = dict(options or {})
-        unknown = set(options) - {"scene", "start"}
-        if unknown:
-            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: scene, start")
-        scene = options.get("scene")
-        if scene is None:
-            index = int(self.np_random.integers(len(self._data)))
-        elif isinstance(scene, (int, np.integer)):
-            index = int(scene)
-        else:
-            ids = [d.scene_id for d in self._data]
-            if scene not in ids and str(Path(scene).resolve()) not in self.scene_dirs:
-                raise ValueError(f"reset options: scene {scene!r} is not one of {ids}")
-            index = ids.index(scene) if scene in ids else self.scene_dirs.index(str(Path(scene).resolve()))
+        index = reset_scene_index(options, [d.scene_id for d in self._data], self.np_random, self.scene_dirs)
         self._scene = data = self._data[index]
         self._observer.reset(scene_maps(str(data.root), self.config.observation, self.config.hard_start_distance_m,
                                         self.config.hard_start_ucd))
-        start = options.get("start")
-        if start is not None:
-            pose = start if isinstance(start, PlanarPose) else PlanarPose(*(float(v) for v in start))
-            if not data.tmap.is_free(np.array([[pose.x, pose.y]]))[0]:
-                raise ValueError(f"reset options: start {pose} is not on a free cell of {data.scene_id}")
+        pose = reset_start(options, data.tmap, data.scene_id)
+        if pose is not None:
             self._lattice_read = set()
             perception = self._perceive(pose)
         else:

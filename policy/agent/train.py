@@ -32,6 +32,7 @@ evaluation harness uses.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import glob
@@ -44,7 +45,7 @@ import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -370,58 +371,77 @@ def build_model(cfg: TrainConfig, vec_env, tb_dir: Path | None):
                n_epochs=p.n_epochs, gamma=p.gamma, gae_lambda=p.gae_lambda, clip_range=p.clip_range,
                ent_coef=p.ent_coef, vf_coef=p.vf_coef, max_grad_norm=p.max_grad_norm,
                policy_kwargs=policy_kwargs(cfg.network), tensorboard_log=str(tb_dir) if tb_dir else None,
-               seed=cfg.seed, device=_device(cfg.device), verbose=0)
+               seed=cfg.seed, device=device_name(cfg.device), verbose=0)
 
 
-def _device(name: str) -> str:
+def device_name(name: str) -> str:
+    """A run's ``device`` setting as torch names it ("auto": CUDA when there is one)."""
     if name != "auto":
-        return name
+        return str(name)
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's CPU threads set to ``n`` while the block runs (0: left as they are), restored after."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def record_run_config(run_dir: Path, current: dict[str, Any], resume: bool,
+                      free: tuple[str, ...] = ("total_timesteps",)) -> None:
+    """Write the run's ``config.yaml``; a resumed run must match the one saved, except the keys in ``free``."""
+    saved = run_dir / "config.yaml"
+    if saved.is_file() and resume:
+        before = fileio.read_yaml(saved)
+        diff = sorted(k for k in set(before) | set(current) if k not in free and before.get(k) != current.get(k))
+        if diff:
+            raise FormatError(saved, f"the run's configuration differs in {diff}: use another name or out_dir")
+    fileio.write_yaml(saved, current)
+
+
+def resume_or_build(run_dir: Path, resume: bool, vec_env, device: str, tb_dir: Path | None, build):
+    """(model, checkpoint): the run's newest SB3 checkpoint loaded onto ``vec_env`` when resuming and there is
+    one (checkpoint None otherwise: ``build()`` makes a fresh model)."""
+    from stable_baselines3 import PPO
+
+    ckpt = latest_checkpoint(run_dir) if resume else None
+    if ckpt is None:
+        return build(), None
+    log.info("resuming from %s", ckpt)
+    return PPO.load(ckpt, env=vec_env, device=device_name(device),
+                    custom_objects={"tensorboard_log": str(tb_dir) if tb_dir else None}), ckpt
+
+
 def train(cfg: TrainConfig, out_dir: Path | None = None, resume: bool = True, progress: bool = True,
           tensorboard: bool = True) -> dict[str, Any]:
     """Train (or resume) the run ``cfg``; returns a summary (paths, steps, seconds)."""
-    import torch
-
-    threads_before = torch.get_num_threads()
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    try:
+    with torch_threads(cfg.torch_threads):
         return _train(cfg, out_dir, resume, progress, tensorboard)
-    finally:
-        torch.set_num_threads(threads_before)
 
 
 def _train(cfg: TrainConfig, out_dir: Path | None, resume: bool, progress: bool, tensorboard: bool) -> dict[str, Any]:
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     run_dir = Path(out_dir) if out_dir else (REPO_ROOT / cfg.out_dir / cfg.name)
     run_dir.mkdir(parents=True, exist_ok=True)
-    saved = run_dir / "config.yaml"
-    current = config_to_dict(cfg)
-    if saved.is_file() and resume:
-        before = fileio.read_yaml(saved)
-        diff = sorted(k for k in set(before) | set(current) if k != "total_timesteps" and before.get(k) != current.get(k))
-        if diff:
-            raise FormatError(saved, f"the run's configuration differs in {diff}: use another name or out_dir")
-    fileio.write_yaml(saved, current)
+    record_run_config(run_dir, config_to_dict(cfg), resume)
     scenes = resolve_scenes(cfg.scenes, cfg.env.mode == "cached", cfg.skip_incomplete_scenes)
     log.info("training on %d scene(s): %s", len(scenes), [s.name for s in scenes])
     fns = [make_env_fn(scenes, cfg.env, i) for i in range(cfg.n_envs)]
     vec = SubprocVecEnv(fns, start_method="spawn") if cfg.vec_env == "subproc" else DummyVecEnv(fns)
     tb_dir = run_dir / "tb" if tensorboard else None
-    ckpt = latest_checkpoint(run_dir) if resume else None
     try:
-        if ckpt is not None:
-            log.info("resuming from %s", ckpt)
-            model = PPO.load(ckpt, env=vec, device=_device(cfg.device),
-                             custom_objects={"tensorboard_log": str(tb_dir) if tb_dir else None})
-        else:
-            model = build_model(cfg, vec, tb_dir)
+        model, ckpt = resume_or_build(run_dir, resume, vec, cfg.device, tb_dir, lambda: build_model(cfg, vec, tb_dir))
         imitation = None
         if cfg.teacher is not None:  # behaviour cloning and DAgger first; skipped phase by phase once done
             from policy.agent import imitation as im
